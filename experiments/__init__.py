@@ -1,0 +1,1 @@
+"""Experiments: runs minds (jaxrecon) in worlds (sims); the ``jaxrecon`` command line."""
