@@ -12,10 +12,10 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
-  "$venv/bin/python" -m pip install --quiet --upgrade pip
+  "$venv/bin/python" -m pip install -qq --upgrade pip
   # The CPU build of torch, before anything that depends on torch can ask for another.
-  "$venv/bin/python" -m pip install --quiet "torch==2.13.0"
-  "$venv/bin/python" -m pip install --quiet -e "$root[test]"
+  "$venv/bin/python" -m pip install -qq "torch==2.13.0"
+  "$venv/bin/python" -m pip install -qq -e "$root[test]"
   echo "$want" > "$stamp"
 fi
 # Debian packages the renderer needs (EGL/Mesa for headless MuJoCo rendering).

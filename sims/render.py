@@ -53,47 +53,104 @@ def camera_info(model: mujoco.MjModel, data: mujoco.MjData, camera: str, width: 
 
 
 class CameraRenderer:
-    """Renders one named camera of a model.
+    """Renders one named camera of a model, depth and segmentation from a single GL pass.
+
+    The pass draws every geom in its segmentation colour (flat, no lighting) and reads the
+    colour buffer (geom ids) and the depth buffer together; RGB takes a second, lit pass and
+    is drawn only when asked for.
 
     Args:
-      model: the compiled world.
+      model: the compiled world; its offscreen framebuffer must hold width x height.
       camera: camera name.
       width, height: image size in pixels.
     """
 
     def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int):
         self.model = model
-        self.camera = camera
         self.width, self.height = int(width), int(height)
-        self._renderer = mujoco.Renderer(model, height=self.height, width=self.width)
+        if self.width > model.vis.global_.offwidth or self.height > model.vis.global_.offheight:
+            raise ValueError(
+                f"image {self.width}x{self.height} exceeds the model's offscreen framebuffer "
+                f"{model.vis.global_.offwidth}x{model.vis.global_.offheight}"
+            )
+        cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if cam_id < 0:
+            raise ValueError(f"camera {camera!r} is not in the model")
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = cam_id
+        self._gl = mujoco.GLContext(self.width, self.height)
+        self._gl.make_current()
+        self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        self._context.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 4 * model.ngeom))
+        self._option = mujoco.MjvOption()
+        self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._labels = geom_labels(model)
+        self._near_m = float(model.vis.map.znear * model.stat.extent)
         self._far_m = float(model.vis.map.zfar * model.stat.extent)
+        self._rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        self._zbuf = np.empty((self.height, self.width), dtype=np.float32)
 
     def close(self) -> None:
-        self._renderer.close()
+        if self._context is not None:
+            self._gl.make_current()
+            self._context.free()
+            self._gl.free()
+            self._context = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: GL may already be gone
+            pass
+
+    def _segment_labels(self) -> np.ndarray:
+        """(ngeom_scene + 1,) label of each segmentation colour id of the current scene."""
+        table = np.full(self._scene.ngeom + 1, SEG_BACKGROUND, dtype=np.int32)
+        geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        for g in self._scene.geoms[: self._scene.ngeom]:
+            if g.segid >= 0 and g.objtype == geom_type and 0 <= g.objid < len(self._labels):
+                table[g.segid + 1] = self._labels[g.objid]
+        return table
 
     def render(self, data: mujoco.MjData, rgb: bool = False):
-        """Render the current state.
+        """Render the current state (kinematics must be up to date).
 
         Returns:
           depth_m: (H, W) float32 camera z in metres, 0 where nothing is hit within the far plane.
           seg: (H, W) int32 labels.
           rgb: (H, W, 3) uint8 or None.
         """
-        r = self._renderer
-        r.update_scene(data, camera=self.camera)
-        r.enable_depth_rendering()
-        depth = r.render().astype(np.float32, copy=True)
-        r.disable_depth_rendering()
-        r.enable_segmentation_rendering()
-        raw = r.render()
-        r.disable_segmentation_rendering()
-        ids, types = raw[..., 0], raw[..., 1]
-        is_geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
-        seg = np.where(is_geom, self._labels[np.clip(ids, 0, len(self._labels) - 1)], SEG_BACKGROUND)
-        seg = seg.astype(np.int32)
-        no_return = (seg == SEG_BACKGROUND) | (depth >= self._far_m * (1 - 1e-4))
+        if self._context is None:
+            raise RuntimeError("render called after close")
+        self._gl.make_current()
+        scene = self._scene
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
+                               mujoco.mjtCatBit.mjCAT_ALL, scene)
+        flags = scene.flags.copy()
+        scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            mujoco.mjr_render(self._rect, scene, self._context)
+            mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._context)
+        finally:
+            np.copyto(scene.flags, flags)
+        ids = (self._rgb[..., 0].astype(np.int32) | (self._rgb[..., 1].astype(np.int32) << 8)
+               | (self._rgb[..., 2].astype(np.int32) << 16))
+        table = self._segment_labels()
+        seg = np.flipud(table[np.clip(ids, 0, len(table) - 1)])
+        # Reversed z in [0, 1] (1 at the near plane, 0 at the far plane) to camera z in metres.
+        n, f = self._near_m, self._far_m
+        z = np.flipud(self._zbuf).astype(np.float64)
+        depth = (n * f / (z * (f - n) + n)).astype(np.float32)
+        no_return = (seg == SEG_BACKGROUND) | (depth >= f * (1 - 1e-4))
         depth[no_return] = 0.0
-        seg[no_return] = SEG_BACKGROUND
-        image = r.render().copy() if rgb else None
-        return depth, seg, image
+        seg = np.where(no_return, SEG_BACKGROUND, seg).astype(np.int32)
+        image = None
+        if rgb:
+            mujoco.mjr_render(self._rect, scene, self._context)
+            mujoco.mjr_readPixels(self._rgb, None, self._rect, self._context)
+            image = np.flipud(self._rgb).copy()
+        return np.ascontiguousarray(depth), np.ascontiguousarray(seg), image
