@@ -75,6 +75,20 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def cmd_bench(args) -> int:
+    """Run benchmarks, ours beside a peer, and print the results."""
+    from experiments.bench import run
+
+    path = Path(args.instances) if args.instances else _default_instances()
+    results = run(args.suite, path, repeats=args.repeats)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        for name, r in results.items():
+            print(f"{name:28s} ours {r['ours_ms']:9.3f} ms   {r['peer']}: {r['peer_ms']:9.3f} ms   x{r['ratio']:.2f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxrecon", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -92,16 +106,24 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--per-scenario", type=int, default=10)
     gen.add_argument("--out", required=True, help="instance file to write")
     gen.set_defaults(func=cmd_generate)
+    bench = sub.add_parser("bench", help="benchmarks, ours beside a peer (medians)")
+    bench.add_argument("suite", nargs="?", default="all", help="world or all (default all)")
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    bench.add_argument("--repeats", type=int, default=50)
+    bench.add_argument("--instances", default=None, help="instance file (default: the paper's)")
+    bench.set_defaults(func=cmd_bench)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering unless the user chose otherwise
     args = build_parser().parse_args(argv)
+    from sims.generate import GenerationError
     from sims.instances import InstanceError
 
     try:
         return args.func(args)
-    except (InstanceError, KeyError) as e:
+    except (InstanceError, GenerationError, KeyError, ValueError) as e:
         print(f"jaxrecon: {e}", file=sys.stderr)
         return 2
 

@@ -451,9 +451,11 @@ def load_instances(path: str | Path) -> InstanceSet:
     """Load and validate an instance file. Raises InstanceError (a ValueError) on bad input."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise InstanceError(f"cannot read {path}: {e.strerror}") from e
+    except UnicodeDecodeError as e:
+        raise InstanceError(f"{path}: not valid JSON (not UTF-8 text: byte {e.start} is {e.object[e.start]:#04x})") from e
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -465,7 +467,7 @@ def save_instances(instances: InstanceSet, path: str | Path) -> None:
     """Write an instance file atomically (a temporary file renamed into place)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(instances.to_json(), indent=1) + "\n")
+    tmp.write_text(json.dumps(instances.to_json(), indent=1) + "\n", encoding="utf-8")
     tmp.replace(path)
 
 
