@@ -33,11 +33,10 @@ from sims.instances import (
     ObjectSpec,
     ShelfSpec,
     check_scene,
-    footprint_polygon,
     object_bounds,
     object_distance,
 )
-from sims.scene import camera_axes
+from sims.occluders import extent_along, occludes
 
 #: Size classes: name -> the footprint widths (box x and y, cylinder diameter) it draws from, metres.
 SIZE_CLASSES: dict[str, tuple[float, ...]] = {
@@ -63,14 +62,9 @@ MIN_GAP_M = 0.015
 FLOOR_CLEARANCE_M = 0.001
 #: Positions are rounded to this many decimals (10 micrometres), like the paper's file.
 POSITION_DECIMALS = 5
-#: Object 0's image outline must lie this far inside object 1's, pixels. Covers rasterisation at the
-#: outlines' edges and MuJoCo's tessellated cylinders (28 slices: within 0.7 % of the radius).
-HIDDEN_MARGIN_PX = 0.5
 #: Placement region margins for a shelf other than the paper's: back wall and side walls, metres.
 REGION_BACK_MARGIN_M = 0.04
 REGION_SIDE_MARGIN_M = 0.03
-#: Vertices of the polygons that approximate a cylinder's rims in the occlusion check.
-_RIM_VERTICES = 48
 #: Occluder-hidden object pairs tried per instance attempt.
 _PAIRS_PER_ATTEMPT = 4
 #: The hidden object's centre lies at most this far beyond the occluder's (along the viewing
@@ -223,106 +217,6 @@ def area_shortfall_m2(objects: Sequence[ObjectSpec], region: PlacementRegion, mi
     return sum(_dilated_area_m2(o, pad) for o in objects) - available
 
 
-# ----------------------------------------------------------------------------- occlusion geometry
-
-
-def _convex_hull(points: np.ndarray) -> np.ndarray:
-    """Counter-clockwise convex hull (k, 2) of 2D points (Andrew's monotone chain)."""
-    pts = sorted(set(map(tuple, np.round(points, 12))))
-    if len(pts) <= 2:
-        return np.array(pts)
-
-    def half(seq):
-        out: list[tuple[float, float]] = []
-        for p in seq:
-            while len(out) >= 2:
-                (ax, ay), (bx, by) = out[-2], out[-1]
-                if (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax) > 0:
-                    break
-                out.pop()
-            out.append(p)
-        return out
-
-    lower, upper = half(pts), half(reversed(pts))
-    return np.array(lower[:-1] + upper[:-1])
-
-
-def _object_points(obj: ObjectSpec, outer: bool) -> np.ndarray:
-    """(k, 3) points whose convex hull approximates the object, in the shelf frame, metres.
-
-    Boxes: the 8 corners (exact). Cylinders: regular polygons at both rims, inscribed
-    (``outer=False``, hull inside the cylinder) or circumscribed (``outer=True``, hull around it).
-    """
-    p = np.asarray(obj.position, dtype=float)
-    h = obj.half_height
-    if obj.shape == "box":
-        hx, hy = obj.size[0] / 2, obj.size[1] / 2
-        c, s = math.cos(obj.yaw), math.sin(obj.yaw)
-        local = np.array([[sx * hx, sy * hy] for sx in (-1, 1) for sy in (-1, 1)])
-        xy = local @ np.array([[c, s], [-s, c]]) + p[:2]
-    else:
-        r = obj.radius / math.cos(math.pi / _RIM_VERTICES) if outer else obj.radius
-        a = np.arange(_RIM_VERTICES) * (2 * math.pi / _RIM_VERTICES)
-        xy = p[:2] + r * np.stack([np.cos(a), np.sin(a)], axis=1)
-    k = len(xy)
-    return np.vstack([np.c_[xy, np.full(k, p[2] - h)], np.c_[xy, np.full(k, p[2] + h)]])
-
-
-def image_outline(obj: ObjectSpec, camera: CameraSpec, *, outer: bool) -> np.ndarray:
-    """Convex outline (k, 2) of an object's image, counter-clockwise, in normalised image
-    coordinates (tangent of the angle off the optical axis, right and up).
-
-    ``outer=True`` gives an outline that contains the true one, ``outer=False`` one inside it.
-    """
-    right, up, forward = camera_axes(camera)
-    rel = _object_points(obj, outer) - np.asarray(camera.position, dtype=float)
-    z = rel @ forward
-    if np.any(z <= 0):
-        raise ValueError("object reaches behind the camera")
-    return _convex_hull(np.stack([rel @ right / z, rel @ up / z], axis=1))
-
-
-def _inside_with_margin(points: np.ndarray, hull: np.ndarray, margin: float) -> bool:
-    """Whether every point lies inside the CCW convex polygon, at least ``margin`` from its edges."""
-    edges = np.roll(hull, -1, axis=0) - hull
-    lengths = np.linalg.norm(edges, axis=1)
-    rel = points[:, None, :] - hull[None, :, :]
-    cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
-    return bool(np.all(cross >= margin * lengths[None, :]))
-
-
-def _extent_along(obj: ObjectSpec, direction: np.ndarray) -> tuple[float, float]:
-    """(min, max) of the footprint projected onto a unit floor direction, metres."""
-    if obj.shape == "box":
-        proj = footprint_polygon(obj) @ direction
-        return float(proj.min()), float(proj.max())
-    c = float(np.dot(obj.position[:2], direction))
-    return c - obj.radius, c + obj.radius
-
-
-def occludes(front: ObjectSpec, back: ObjectSpec, camera: CameraSpec, margin_px: float = HIDDEN_MARGIN_PX) -> bool:
-    """Whether ``front`` hides ``back`` completely from the camera (a sufficient test).
-
-    True when a vertical plane, perpendicular to the floor direction from the camera to the
-    front object's centre, separates the two footprints with the camera on the front side, and
-    the back object's (outer) image outline lies at least ``margin_px`` pixels inside the front
-    object's (inner) outline. Every camera ray that reaches the back object then meets the front
-    object first.
-    """
-    cam_xy = np.asarray(camera.position[:2], dtype=float)
-    d = np.asarray(front.position[:2], dtype=float) - cam_xy
-    norm = float(np.linalg.norm(d))
-    if norm < 1e-9:
-        return False
-    d /= norm
-    if _extent_along(front, d)[1] >= _extent_along(back, d)[0]:
-        return False
-    pixel = 2 * math.tan(math.radians(camera.fovy_deg) / 2) / camera.height
-    return _inside_with_margin(
-        image_outline(back, camera, outer=True), image_outline(front, camera, outer=False), margin_px * pixel
-    )
-
-
 # ----------------------------------------------------------------------------- placement
 
 
@@ -393,8 +287,8 @@ def _place_hidden_pair(
         d /= np.linalg.norm(d)
         side = np.array([-d[1], d[0]])
         # Start just behind the front object's footprint along d.
-        hi_f = _extent_along(f, d)[1]
-        lo_b = _extent_along(_at(back, (0.0, 0.0)), d)[0]
+        hi_f = extent_along(f, d)[1]
+        lo_b = extent_along(_at(back, (0.0, 0.0)), d)[0]
         t0 = (hi_f - float(np.dot(f.position[:2], d))) - lo_b + min_gap_m
         t = rng.uniform(t0, t0 + _SHADOW_DEPTH_M)
         s = rng.uniform(-_SHADOW_SIDE_M, _SHADOW_SIDE_M)

@@ -27,7 +27,6 @@ from sims.generate import (
     class_counts,
     generate_instance,
     generate_instance_set,
-    occludes,
     sample_objects,
     size_class,
 )
@@ -39,6 +38,7 @@ from sims.instances import (
     object_distance,
     save_instances,
 )
+from sims.occluders import occludes
 from sims.world import World
 
 REPO = Path(__file__).resolve().parents[1]
