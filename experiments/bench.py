@@ -28,8 +28,13 @@ def median_ms(fn: Callable[[], object], repeats: int = 50, warmup: int = 5) -> f
 
 
 def entry(ours_ms: float, peer: str, peer_ms: float, **extra) -> dict:
-    return {"ours_ms": round(ours_ms, 4), "peer": peer, "peer_ms": round(peer_ms, 4),
-            "ratio": round(peer_ms / ours_ms, 3), **extra}
+    return {
+        "ours_ms": round(ours_ms, 4),
+        "peer": peer,
+        "peer_ms": round(peer_ms, 4),
+        "ratio": round(peer_ms / ours_ms, 3),
+        **extra,
+    }
 
 
 def bench_world(instances_path: Path, repeats: int = 50) -> dict:
@@ -66,8 +71,11 @@ def bench_world(instances_path: Path, repeats: int = 50) -> dict:
     finally:
         peer.close()
         world.close()
-    return {"observe_depth_seg": entry(ours, "mujoco.Renderer (depth and segmentation passes)", theirs,
-                                       image=f"{w}x{h}", goal_ms=10.0)}
+    return {
+        "observe_depth_seg": entry(
+            ours, "mujoco.Renderer (depth and segmentation passes)", theirs, image=f"{w}x{h}", goal_ms=10.0
+        )
+    }
 
 
 SUITES = {"world": bench_world}

@@ -101,8 +101,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     gen = sub.add_parser("generate", help="generate instances following the paper's distribution")
     gen.add_argument("--seed", type=int, default=0)
-    gen.add_argument("--scenarios", default="5-1,5-2,5-3,8-1,8-2,8-3,11-1,11-2,11-3",
-                     help="comma-separated scenarios n-k (default: all nine)")
+    gen.add_argument(
+        "--scenarios",
+        default="5-1,5-2,5-3,8-1,8-2,8-3,11-1,11-2,11-3",
+        help="comma-separated scenarios n-k (default: all nine)",
+    )
     gen.add_argument("--per-scenario", type=int, default=10)
     gen.add_argument("--out", required=True, help="instance file to write")
     gen.set_defaults(func=cmd_generate)

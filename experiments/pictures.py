@@ -12,9 +12,21 @@ from jaxrecon.env import SEG_BACKGROUND, SEG_ROBOT, SEG_SHELF, Observation
 #: Colours of object labels 0..; special labels have their own.
 PALETTE = np.array(
     [
-        [230, 85, 13], [49, 130, 189], [253, 174, 107], [117, 107, 177], [116, 196, 118],
-        [158, 202, 225], [222, 45, 38], [247, 104, 161], [65, 171, 93], [140, 86, 75],
-        [188, 189, 220], [255, 237, 111], [102, 194, 165], [231, 138, 195], [166, 216, 84],
+        [230, 85, 13],
+        [49, 130, 189],
+        [253, 174, 107],
+        [117, 107, 177],
+        [116, 196, 118],
+        [158, 202, 225],
+        [222, 45, 38],
+        [247, 104, 161],
+        [65, 171, 93],
+        [140, 86, 75],
+        [188, 189, 220],
+        [255, 237, 111],
+        [102, 194, 165],
+        [231, 138, 195],
+        [166, 216, 84],
     ],
     dtype=np.uint8,
 )
@@ -55,8 +67,13 @@ def save_observation(obs: Observation, out_dir: Path, stem: str = "camera") -> d
     paths["seg"] = out_dir / f"{stem}_seg.png"
     Image.fromarray(segmentation_picture(obs.seg)).save(paths["seg"])
     paths["arrays"] = out_dir / f"{stem}.npz"
-    arrays = {"depth_m": obs.depth_m, "seg": obs.seg, "q": obs.q, "K": obs.camera.intrinsics.K,
-              "T_world_cam": obs.camera.T_world_cam}
+    arrays = {
+        "depth_m": obs.depth_m,
+        "seg": obs.seg,
+        "q": obs.q,
+        "K": obs.camera.intrinsics.K,
+        "T_world_cam": obs.camera.T_world_cam,
+    }
     if obs.rgb is not None:
         arrays["rgb"] = obs.rgb
     np.savez_compressed(paths["arrays"], **arrays)

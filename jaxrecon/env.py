@@ -57,9 +57,7 @@ class CameraIntrinsics:
     @property
     def K(self) -> np.ndarray:
         """The (3, 3) intrinsic matrix."""
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
     @staticmethod
     def from_fovy(width: int, height: int, fovy_deg: float, near_m: float, far_m: float):

@@ -121,8 +121,10 @@ class PlacementRegion:
         lo, hi = object_bounds(obj)
         tol = 1e-6
         return bool(
-            lo[0] >= self.low[0] - tol and lo[1] >= self.low[1] - tol
-            and hi[0] <= self.high[0] + tol and hi[1] <= self.high[1] + tol
+            lo[0] >= self.low[0] - tol
+            and lo[1] >= self.low[1] - tol
+            and hi[0] <= self.high[0] + tol
+            and hi[1] <= self.high[1] + tol
         )
 
 
@@ -303,7 +305,9 @@ def _place_hidden_pair(
 def _hideable_pairs(rng: np.random.Generator, objects: Sequence[ObjectSpec]) -> list[tuple[int, int]]:
     """(hidden, occluder) index pairs worth trying, in random order: the occluder is taller."""
     pairs = [
-        (a, b) for a in range(len(objects)) for b in range(len(objects))
+        (a, b)
+        for a in range(len(objects))
+        for b in range(len(objects))
         if a != b and objects[a].half_height < objects[b].half_height - 1e-9
     ]
     order = rng.permutation(len(pairs))
@@ -340,8 +344,10 @@ def _place_others(
                 clearance.add(candidate)
                 break
         if i not in out:
-            return out, (f"could not place a {size_class(drawn[i])} {drawn[i].shape} in {attempts} samples "
-                         f"after placing {len(out) + len(placed)} of {len(drawn)} objects")
+            return out, (
+                f"could not place a {size_class(drawn[i])} {drawn[i].shape} in {attempts} samples "
+                f"after placing {len(out) + len(placed)} of {len(drawn)} objects"
+            )
     return out, ""
 
 
@@ -416,16 +422,25 @@ def generate_instance(
         raise ValueError(f"n_objects must be an integer >= 2 (object 0 hides behind object 1), got {n_objects!r}")
     if class_fractions is None and level not in LEVEL_FRACTIONS:
         raise ValueError(f"level must be one of {sorted(LEVEL_FRACTIONS)}, got {level!r}")
-    for label, value in (("max_object_attempts", max_object_attempts), ("max_pair_attempts", max_pair_attempts),
-                         ("max_instance_attempts", max_instance_attempts)):
+    for label, value in (
+        ("max_object_attempts", max_object_attempts),
+        ("max_pair_attempts", max_pair_attempts),
+        ("max_instance_attempts", max_instance_attempts),
+    ):
         if value < 1:
             raise ValueError(f"{label} must be >= 1, got {value!r}")
     if not (math.isfinite(yaw_range_rad) and yaw_range_rad >= 0):
         raise ValueError(f"yaw_range_rad must be a finite number >= 0, got {yaw_range_rad!r}")
     rng = _as_generator(rng_or_seed)
     lo_s, hi_s = shelf.low, shelf.high
-    if (region.low[0] < lo_s[0] or region.low[1] < lo_s[1] or region.high[0] > hi_s[0]
-            or region.high[1] > hi_s[1] or region.low[0] >= region.high[0] or region.low[1] >= region.high[1]):
+    if (
+        region.low[0] < lo_s[0]
+        or region.low[1] < lo_s[1]
+        or region.high[0] > hi_s[0]
+        or region.high[1] > hi_s[1]
+        or region.low[0] >= region.high[0]
+        or region.low[1] >= region.high[1]
+    ):
         raise ValueError(f"placement region {region} is empty or leaves the shelf interior")
     if max(HEIGHTS_M) + FLOOR_CLEARANCE_M > hi_s[2]:
         raise ValueError(f"the shelf interior ({hi_s[2]:.3f} m high) is lower than the tallest object")
@@ -434,13 +449,16 @@ def generate_instance(
     fractions = LEVEL_FRACTIONS[level] if class_fractions is None else class_fractions
     smallest = [
         ObjectSpec("cylinder", (0.0, 0.0, 0.0), radius=SIZE_CLASSES[c][0] / 2, height=HEIGHTS_M[0])
-        for c, k in zip(CLASS_NAMES, class_counts(n_objects, fractions)) for _ in range(k)
+        for c, k in zip(CLASS_NAMES, class_counts(n_objects, fractions))
+        for _ in range(k)
     ]
     shortfall = area_shortfall_m2(smallest, region, min_gap_m)
     if shortfall > 0:
-        reason = (f"{n_objects} objects of class counts {class_counts(n_objects, fractions)} cannot fit "
-                  f"{min_gap_m * 100:.1f} cm apart in the {region.area_m2:.4f} m^2 placement region "
-                  f"(area bound exceeded by {shortfall:.4f} m^2 even at the smallest sizes)")
+        reason = (
+            f"{n_objects} objects of class counts {class_counts(n_objects, fractions)} cannot fit "
+            f"{min_gap_m * 100:.1f} cm apart in the {region.area_m2:.4f} m^2 placement region "
+            f"(area bound exceeded by {shortfall:.4f} m^2 even at the smallest sizes)"
+        )
         raise GenerationError(reason, scenario=scenario, name=name, reason=reason)
 
     reason = "no attempt made"
@@ -460,8 +478,10 @@ def generate_instance(
             if placed_pair is not None:
                 break
         if placed_pair is None:
-            reason = (f"no hiding place found for any of {len(pairs)} (hidden, occluder) pairs "
-                      f"in {max_pair_attempts} samples each")
+            reason = (
+                f"no hiding place found for any of {len(pairs)} (hidden, occluder) pairs "
+                f"in {max_pair_attempts} samples each"
+            )
             continue
         rest_indices = [i for i in range(n_objects) if i not in (a, b)]
         rest, failure = _place_others(rng, drawn, rest_indices, placed_pair, region, min_gap_m, max_object_attempts)
@@ -469,8 +489,9 @@ def generate_instance(
             reason = failure
             continue
         objects = (*placed_pair, *(rest[i] for i in rest_indices))
-        instance = Instance(name=name, n_objects=n_objects, level=level, objects=objects,
-                            extra={**(extra or {}), "hidden_object": 0})
+        instance = Instance(
+            name=name, n_objects=n_objects, level=level, objects=objects, extra={**(extra or {}), "hidden_object": 0}
+        )
         check_scene(instance, shelf, min_gap_m=min_gap_m)  # by construction; raises on a bug
         if 0 not in hidden_by_rendering(instance, shelf, camera):
             reason = "object 0 was visible in the rendered image"
@@ -478,7 +499,9 @@ def generate_instance(
         return instance
     raise GenerationError(
         f"no valid instance in {max_instance_attempts} attempts; last failure: {reason}",
-        scenario=scenario, name=name, reason=reason,
+        scenario=scenario,
+        name=name,
+        reason=reason,
     )
 
 
@@ -533,16 +556,29 @@ def generate_instance_set(
     for n, k in parsed:
         for i in range(1, per_scenario + 1):
             rng = np.random.default_rng(np.random.SeedSequence([int(seed), n, k, i]))
-            instances.append(generate_instance(
-                rng, n, k, f"{n}-{k}-{i}", shelf, camera, extra={"index": i}, **options,
-            ))
+            instances.append(
+                generate_instance(
+                    rng,
+                    n,
+                    k,
+                    f"{n}-{k}-{i}",
+                    shelf,
+                    camera,
+                    extra={"index": i},
+                    **options,
+                )
+            )
     meta = {
         "source": f"sims.generate: seed {int(seed)}, {per_scenario} per scenario, following section 7.1 "
-                  "of arXiv 2205.11719",
+        "of arXiv 2205.11719",
         "units": "metres, radians",
-        "generator": {"seed": int(seed), "scenarios": [f"{n}-{k}" for n, k in parsed],
-                      "per_scenario": int(per_scenario), "min_gap_m": options.get("min_gap_m", MIN_GAP_M),
-                      "yaw_range_rad": options.get("yaw_range_rad", 0.0)},
+        "generator": {
+            "seed": int(seed),
+            "scenarios": [f"{n}-{k}" for n, k in parsed],
+            "per_scenario": int(per_scenario),
+            "min_gap_m": options.get("min_gap_m", MIN_GAP_M),
+            "yaw_range_rad": options.get("yaw_range_rad", 0.0),
+        },
     }
     timeouts = {k: float(v) for k, v in DEFAULT_TIMEOUTS_S.items()}
     return InstanceSet(shelf=shelf, camera=camera, timeouts_s=timeouts, instances=tuple(instances), meta=meta)

@@ -241,9 +241,7 @@ def parse_object(d: Any, *, instance: str, index: int) -> ObjectSpec:
     mesh = _require(d, "mesh", where=at)
     if not isinstance(mesh, str) or not mesh:
         raise InstanceError(f"expected a mesh reference such as 'ycb:NAME', got {mesh!r}", **at, field="mesh")
-    raise InstanceError(
-        f"mesh objects ({mesh!r}) are not supported by this version of sims", **at, field="shape"
-    )
+    raise InstanceError(f"mesh objects ({mesh!r}) are not supported by this version of sims", **at, field="shape")
 
 
 # ----------------------------------------------------------------------------- geometry checks
@@ -350,7 +348,9 @@ def check_scene(instance: Instance, shelf: ShelfSpec, min_gap_m: float = 0.0) ->
         if lo[2] < lo_s[2] - TOLERANCE_M:
             raise InstanceError(
                 f"goes through the floor: bottom at z = {lo[2]:.4f} m < 0",
-                instance=instance.name, object_index=i, field="position",
+                instance=instance.name,
+                object_index=i,
+                field="position",
             )
         axes = "xyz"
         for k in range(3):
@@ -358,7 +358,9 @@ def check_scene(instance: Instance, shelf: ShelfSpec, min_gap_m: float = 0.0) ->
                 raise InstanceError(
                     f"lies outside the shelf interior along {axes[k]}: spans "
                     f"[{lo[k]:.4f}, {hi[k]:.4f}] m, interior [{lo_s[k]:.4f}, {hi_s[k]:.4f}] m",
-                    instance=instance.name, object_index=i, field="position",
+                    instance=instance.name,
+                    object_index=i,
+                    field="position",
                 )
     for i in range(len(instance.objects)):
         for j in range(i + 1, len(instance.objects)):
@@ -366,12 +368,16 @@ def check_scene(instance: Instance, shelf: ShelfSpec, min_gap_m: float = 0.0) ->
             if d < -TOLERANCE_M:
                 raise InstanceError(
                     f"intersects object {j} (overlap {-d * 1000:.1f} mm)",
-                    instance=instance.name, object_index=i, field="position",
+                    instance=instance.name,
+                    object_index=i,
+                    field="position",
                 )
             if min_gap_m > 0 and d < min_gap_m - TOLERANCE_M:
                 raise InstanceError(
                     f"is {d * 1000:.1f} mm from object {j}, less than {min_gap_m * 1000:.1f} mm",
-                    instance=instance.name, object_index=i, field="position",
+                    instance=instance.name,
+                    object_index=i,
+                    field="position",
                 )
 
 
@@ -410,18 +416,25 @@ def parse_instances(doc: Any, source: str = "<document>") -> InstanceSet:
         if key not in doc:
             raise InstanceError(f"{source}: missing key", field=key)
     shelf_d = doc["shelf"]
-    inner = _vector(_require(shelf_d, "inner_size", where={"field": "shelf"}), 3,
-                    where={"field": "shelf.inner_size"}, positive=True)
+    inner = _vector(
+        _require(shelf_d, "inner_size", where={"field": "shelf"}), 3, where={"field": "shelf.inner_size"}, positive=True
+    )
     shelf = ShelfSpec(inner_size=inner)
     cam_d = doc["camera"]
     defaults = CameraSpec()
     try:
         camera = CameraSpec(
-            position=_vector(_require(cam_d, "position", where={"field": "camera"}), 3, where={"field": "camera.position"}),
-            look_at=_vector(_require(cam_d, "look_at", where={"field": "camera"}), 3, where={"field": "camera.look_at"}),
+            position=_vector(
+                _require(cam_d, "position", where={"field": "camera"}), 3, where={"field": "camera.position"}
+            ),
+            look_at=_vector(
+                _require(cam_d, "look_at", where={"field": "camera"}), 3, where={"field": "camera.look_at"}
+            ),
             width=int(cam_d.get("width", defaults.width)),
             height=int(cam_d.get("height", defaults.height)),
-            fovy_deg=_finite_number(cam_d.get("fovy_deg", defaults.fovy_deg), where={"field": "camera.fovy_deg"}, positive=True),
+            fovy_deg=_finite_number(
+                cam_d.get("fovy_deg", defaults.fovy_deg), where={"field": "camera.fovy_deg"}, positive=True
+            ),
             near=_finite_number(cam_d.get("near", defaults.near), where={"field": "camera.near"}, positive=True),
             far=_finite_number(cam_d.get("far", defaults.far), where={"field": "camera.far"}, positive=True),
         )
@@ -434,7 +447,9 @@ def parse_instances(doc: Any, source: str = "<document>") -> InstanceSet:
     timeouts = doc.get("timeouts_s", DEFAULT_TIMEOUTS_S)
     if not isinstance(timeouts, dict):
         raise InstanceError(f"{source}: expected an object of scenario -> seconds", field="timeouts_s")
-    timeouts = {str(k): _finite_number(v, where={"field": f"timeouts_s.{k}"}, positive=True) for k, v in timeouts.items()}
+    timeouts = {
+        str(k): _finite_number(v, where={"field": f"timeouts_s.{k}"}, positive=True) for k, v in timeouts.items()
+    }
     raw = doc["instances"]
     if not isinstance(raw, list):
         raise InstanceError(f"{source}: expected a list", field="instances")
@@ -455,7 +470,9 @@ def load_instances(path: str | Path) -> InstanceSet:
     except OSError as e:
         raise InstanceError(f"cannot read {path}: {e.strerror}") from e
     except UnicodeDecodeError as e:
-        raise InstanceError(f"{path}: not valid JSON (not UTF-8 text: byte {e.start} is {e.object[e.start]:#04x})") from e
+        raise InstanceError(
+            f"{path}: not valid JSON (not UTF-8 text: byte {e.start} is {e.object[e.start]:#04x})"
+        ) from e
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:

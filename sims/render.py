@@ -41,7 +41,9 @@ def camera_info(model: mujoco.MjModel, data: mujoco.MjData, camera: str, width: 
     """
     cam = model.camera(camera)
     intr = CameraIntrinsics.from_fovy(
-        width, height, float(cam.fovy[0]),
+        width,
+        height,
+        float(cam.fovy[0]),
         near_m=float(model.vis.map.znear * model.stat.extent),
         far_m=float(model.vis.map.zfar * model.stat.extent),
     )
@@ -127,8 +129,7 @@ class CameraRenderer:
             raise RuntimeError("render called after close")
         self._gl.make_current()
         scene = self._scene
-        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera,
-                               mujoco.mjtCatBit.mjCAT_ALL, scene)
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
         flags = scene.flags.copy()
         scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
@@ -137,8 +138,11 @@ class CameraRenderer:
             mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._context)
         finally:
             np.copyto(scene.flags, flags)
-        ids = (self._rgb[..., 0].astype(np.int32) | (self._rgb[..., 1].astype(np.int32) << 8)
-               | (self._rgb[..., 2].astype(np.int32) << 16))
+        ids = (
+            self._rgb[..., 0].astype(np.int32)
+            | (self._rgb[..., 1].astype(np.int32) << 8)
+            | (self._rgb[..., 2].astype(np.int32) << 16)
+        )
         table = self._segment_labels()
         seg = np.flipud(table[np.clip(ids, 0, len(table) - 1)])
         # Reversed z in [0, 1] (1 at the near plane, 0 at the far plane) to camera z in metres.

@@ -22,9 +22,17 @@ ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 Q_HOME = np.array([0.085, -0.535, 0.675, -2.710, 0.161, 2.827, 0.132])
 CAMERA_NAME = "shelf_cam"
 OBJECT_COLOURS = (
-    (0.85, 0.33, 0.10), (0.00, 0.45, 0.74), (0.93, 0.69, 0.13), (0.49, 0.18, 0.56),
-    (0.47, 0.67, 0.19), (0.30, 0.75, 0.93), (0.64, 0.08, 0.18), (0.95, 0.50, 0.65),
-    (0.20, 0.60, 0.50), (0.60, 0.40, 0.20), (0.55, 0.55, 0.85),
+    (0.85, 0.33, 0.10),
+    (0.00, 0.45, 0.74),
+    (0.93, 0.69, 0.13),
+    (0.49, 0.18, 0.56),
+    (0.47, 0.67, 0.19),
+    (0.30, 0.75, 0.93),
+    (0.64, 0.08, 0.18),
+    (0.95, 0.50, 0.65),
+    (0.20, 0.60, 0.50),
+    (0.60, 0.40, 0.20),
+    (0.55, 0.55, 0.85),
 )
 
 
@@ -133,16 +141,34 @@ def build_mjcf(
         for d in robot_root.findall("default/default"):
             default.append(d)
     world = ET.SubElement(root, "worldbody")
-    ET.SubElement(world, "light", pos="-0.5 0 1.2", dir="0.5 0 -1", directional="true", castshadow="false",
-                  diffuse="0.5 0.5 0.5")
+    ET.SubElement(
+        world, "light", pos="-0.5 0 1.2", dir="0.5 0 -1", directional="true", castshadow="false", diffuse="0.5 0.5 0.5"
+    )
 
     for name, (lo, hi) in shelf_boxes(shelf).items():
-        ET.SubElement(world, "geom", name=name, type="box", pos=_fmt((lo + hi) / 2), size=_fmt((hi - lo) / 2),
-                      rgba="0.62 0.5 0.38 1", contype="1", conaffinity="1", group="0")
+        ET.SubElement(
+            world,
+            "geom",
+            name=name,
+            type="box",
+            pos=_fmt((lo + hi) / 2),
+            size=_fmt((hi - lo) / 2),
+            rgba="0.62 0.5 0.38 1",
+            contype="1",
+            conaffinity="1",
+            group="0",
+        )
 
     right, up, _ = camera_axes(camera)
-    ET.SubElement(world, "camera", name=CAMERA_NAME, pos=_fmt(camera.position), xyaxes=_fmt(np.r_[right, up]),
-                  fovy=f"{camera.fovy_deg:.6g}", resolution=f"{camera.width} {camera.height}")
+    ET.SubElement(
+        world,
+        "camera",
+        name=CAMERA_NAME,
+        pos=_fmt(camera.position),
+        xyaxes=_fmt(np.r_[right, up]),
+        fovy=f"{camera.fovy_deg:.6g}",
+        resolution=f"{camera.width} {camera.height}",
+    )
 
     if instance is not None:
         for i, obj in enumerate(instance.objects):
@@ -150,11 +176,29 @@ def build_mjcf(
             ET.SubElement(body, "freejoint", name=f"obj{i}_free")
             rgba = _fmt((*OBJECT_COLOURS[i % len(OBJECT_COLOURS)], 1.0))
             if obj.shape == "box":
-                ET.SubElement(body, "geom", name=f"obj{i}", type="box", size=_fmt(np.array(obj.size) / 2), rgba=rgba,
-                              contype="1", conaffinity="1", density="500")
+                ET.SubElement(
+                    body,
+                    "geom",
+                    name=f"obj{i}",
+                    type="box",
+                    size=_fmt(np.array(obj.size) / 2),
+                    rgba=rgba,
+                    contype="1",
+                    conaffinity="1",
+                    density="500",
+                )
             elif obj.shape == "cylinder":
-                ET.SubElement(body, "geom", name=f"obj{i}", type="cylinder", size=_fmt([obj.radius, obj.height / 2]),
-                              rgba=rgba, contype="1", conaffinity="1", density="500")
+                ET.SubElement(
+                    body,
+                    "geom",
+                    name=f"obj{i}",
+                    type="cylinder",
+                    size=_fmt([obj.radius, obj.height / 2]),
+                    rgba=rgba,
+                    contype="1",
+                    conaffinity="1",
+                    density="500",
+                )
             else:
                 raise NotImplementedError(f"object {i}: shape {obj.shape!r} has no MJCF builder yet")
 

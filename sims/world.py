@@ -191,8 +191,9 @@ class World:
     @property
     def shelf(self) -> ShelfGeometry:
         boxes = np.stack(list(shelf_boxes(self.shelf_spec).values()))
-        return ShelfGeometry(inner_size_m=tuple(self.shelf_spec.inner_size), wall_thickness_m=WALL_THICKNESS_M,
-                             boxes=boxes)
+        return ShelfGeometry(
+            inner_size_m=tuple(self.shelf_spec.inner_size), wall_thickness_m=WALL_THICKNESS_M, boxes=boxes
+        )
 
     @property
     def robot(self) -> RobotInfo:
@@ -241,7 +242,7 @@ class World:
         steps = 0
         for k in range(len(path)):
             if k > 0:
-                for q in self._interpolate(path[k - 1], path[k]):
+                for q in self.interpolate(path[k - 1], path[k]):
                     self._set_q(q)
                     steps += 1
                     self.audit.steps += 1
@@ -294,8 +295,8 @@ class World:
             mujoco.mj_kinematics(self.model, d)
             T = self._tcp_pose(d) @ self._T_tcp_obj
             a = self._obj_qadr[self.held]
-            d.qpos[a:a + 3] = T[:3, 3]
-            d.qpos[a + 3:a + 7] = _mat_to_quat(T[:3, :3])
+            d.qpos[a : a + 3] = T[:3, 3]
+            d.qpos[a + 3 : a + 7] = _mat_to_quat(T[:3, :3])
         mujoco.mj_kinematics(self.model, d)
 
     def _tcp_pose(self, d: mujoco.MjData) -> np.ndarray:
@@ -324,7 +325,7 @@ class World:
             out[i] = s.site_xpos[self._tcp_site]
         return out
 
-    def _interpolate(self, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    def interpolate(self, qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
         """(n, 7) configurations after qa up to qb, each step within the tcp and joint bounds."""
         n = max(1, math.ceil(np.max(np.abs(qb - qa)) / MAX_JOINT_STEP_RAD - 1e-9))
         for _ in range(20):
@@ -359,11 +360,17 @@ class World:
         for (g1, g2), depth in worst.items():
             r1, r2 = self._is_robot_geom[g1], self._is_robot_geom[g2]
             kind = "self" if (r1 and r2) else ("robot" if r1 and g2 != held_geom else "held")
-            self.audit.collisions.append(ContactRecord(
-                step=self.audit.steps, motion=motion_index, label=label,
-                bodies=(m.body(m.geom_bodyid[g1]).name, m.body(m.geom_bodyid[g2]).name),
-                geoms=(m.geom(g1).name, m.geom(g2).name), depth_m=depth, kind=kind,
-            ))
+            self.audit.collisions.append(
+                ContactRecord(
+                    step=self.audit.steps,
+                    motion=motion_index,
+                    label=label,
+                    bodies=(m.body(m.geom_bodyid[g1]).name, m.body(m.geom_bodyid[g2]).name),
+                    geoms=(m.geom(g1).name, m.geom(g2).name),
+                    depth_m=depth,
+                    kind=kind,
+                )
+            )
 
     def _geom_distance(self, g1: int, g2: int, distmax: float = 0.05) -> float:
         fromto = np.zeros(6)
@@ -468,5 +475,6 @@ class GroundTruth:
         mujoco.mj_collision(m, d)
         return [
             (m.geom(int(c.geom[0])).name, m.geom(int(c.geom[1])).name, -float(c.dist))
-            for c in d.contact[: d.ncon] if c.dist <= -min_depth_m
+            for c in d.contact[: d.ncon]
+            if c.dist <= -min_depth_m
         ]

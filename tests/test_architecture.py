@@ -49,7 +49,18 @@ def test_import_linter_contracts_hold():
     exe = Path(sys.executable).with_name("lint-imports")
     if not exe.exists():
         pytest.fail("import-linter is part of the test extra; install the project with [test]")
-    result = subprocess.run([str(exe), "--config", str(REPO / "pyproject.toml")], cwd=REPO,
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [str(exe), "--config", str(REPO / "pyproject.toml")], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     assert "2 kept, 0 broken" in result.stdout
+
+
+def test_ruff_finds_nothing():
+    exe = Path(sys.executable).with_name("ruff")
+    if not exe.exists():
+        pytest.fail("ruff is part of the test extra; install the project with [test]")
+    result = subprocess.run(
+        [str(exe), "check", "--no-cache", str(REPO)], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stdout + result.stderr

@@ -13,9 +13,21 @@ from PIL import Image
 def test_demo_writes_rgb_depth_and_segmentation(tmp_path, paper_path):
     out = tmp_path / "demo"
     result = subprocess.run(
-        [sys.executable, "-m", "experiments", "demo", "--instances", str(paper_path), "--instance", "5-1-1",
-         "--out", str(out)],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "experiments",
+            "demo",
+            "--instances",
+            str(paper_path),
+            "--instance",
+            "5-1-1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert result.returncode == 0, result.stderr
     for name in ("camera_rgb.png", "camera_depth.png", "camera_seg.png"):
@@ -32,9 +44,21 @@ def test_demo_writes_rgb_depth_and_segmentation(tmp_path, paper_path):
 
 def test_demo_names_an_unknown_instance(tmp_path, paper_path):
     result = subprocess.run(
-        [sys.executable, "-m", "experiments", "demo", "--instances", str(paper_path), "--instance", "9-9-9",
-         "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "experiments",
+            "demo",
+            "--instances",
+            str(paper_path),
+            "--instance",
+            "9-9-9",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert result.returncode == 2
     assert "9-9-9" in result.stderr

@@ -148,10 +148,17 @@ def test_nan_values(paper_doc, tmp_path, shape, key):
     _assert_names(_load_error(tmp_path, doc), ins["name"], k, key, "finite")
 
 
-@pytest.mark.parametrize("shape,key", [
-    ("box", "position"), ("cylinder", "position"), ("box", "size"),
-    ("cylinder", "radius"), ("cylinder", "height"), ("box", "shape"),
-])
+@pytest.mark.parametrize(
+    "shape,key",
+    [
+        ("box", "position"),
+        ("cylinder", "position"),
+        ("box", "size"),
+        ("cylinder", "radius"),
+        ("cylinder", "height"),
+        ("box", "shape"),
+    ],
+)
 def test_missing_object_key(paper_doc, tmp_path, shape, key):
     doc = copy.deepcopy(paper_doc)
     ins = doc["instances"][77]
@@ -188,13 +195,16 @@ def _height(o: dict) -> float:
     return o["size"][2] if o["shape"] == "box" else o["height"]
 
 
-@pytest.mark.parametrize("axis,value,words", [
-    (0, 0.295, "along x"),     # beyond the back wall (interior depth 0.30 m)
-    (0, -0.001, "along x"),    # sticks out of the opening
-    (1, 0.39, "along y"),      # through the left wall (half width 0.40 m)
-    (1, -0.385, "along y"),    # through the right wall
-    (2, 0.27, "along z"),      # through the top (interior height 0.30 m)
-])
+@pytest.mark.parametrize(
+    "axis,value,words",
+    [
+        (0, 0.295, "along x"),  # beyond the back wall (interior depth 0.30 m)
+        (0, -0.001, "along x"),  # sticks out of the opening
+        (1, 0.39, "along y"),  # through the left wall (half width 0.40 m)
+        (1, -0.385, "along y"),  # through the right wall
+        (2, 0.27, "along z"),  # through the top (interior height 0.30 m)
+    ],
+)
 def test_object_outside_the_shelf(paper_doc, tmp_path, axis, value, words):
     doc = copy.deepcopy(paper_doc)
     ins = doc["instances"][30]
@@ -243,12 +253,16 @@ INTERSECTING = {
 # Pairs that clear each other by the given gap (metres) though their axis-aligned bounds
 # overlap (all but the last): they must load.
 NEAR_MISSES = {
-    "box-box-yaw": ([_box(0.10, 0.0, 0.10, 0.02), _box(0.10, 0.01 + _LOW_CORNER + 0.001, 0.10, 0.02, math.pi / 4)],
-                    0.001),
+    "box-box-yaw": (
+        [_box(0.10, 0.0, 0.10, 0.02), _box(0.10, 0.01 + _LOW_CORNER + 0.001, 0.10, 0.02, math.pi / 4)],
+        0.001,
+    ),
     "box-cylinder-corner": ([_box(0.10, 0.0, 0.06, 0.06), _cyl(0.13 + 0.026 * _S, 0.03 + 0.026 * _S, 0.025)], 0.001),
     "cylinder-cylinder": ([_cyl(0.10, 0.0, 0.025), _cyl(0.10 + 0.051 * _S, 0.051 * _S, 0.025)], 0.001),
-    "box-box-yaw-0": ([_box(0.10, 0.0, 0.10, 0.02), _box(0.10, 0.01 + _LOW_CORNER - 0.004, 0.10, 0.02)],
-                      _LOW_CORNER - 0.004 - 0.01),
+    "box-box-yaw-0": (
+        [_box(0.10, 0.0, 0.10, 0.02), _box(0.10, 0.01 + _LOW_CORNER - 0.004, 0.10, 0.02)],
+        _LOW_CORNER - 0.004 - 0.01,
+    ),
 }
 
 
@@ -290,14 +304,17 @@ def test_missing_file(tmp_path):
         load_instances(tmp_path / "nope.json")
 
 
-@pytest.mark.parametrize("mutate,field,words", [
-    (lambda d: d["instances"], None, "expected a JSON object at the top level"),
-    (lambda d: "a string", None, "expected a JSON object at the top level"),
-    (lambda d: {**d, "format": "shelf-instances/2"}, "format", "unsupported format"),
-    (lambda d: {k: v for k, v in d.items() if k != "instances"}, "instances", "missing key"),
-    (lambda d: {k: v for k, v in d.items() if k != "shelf"}, "shelf", "missing key"),
-    (lambda d: {**d, "instances": {"5-1-1": d["instances"][0]}}, "instances", "expected a list"),
-])
+@pytest.mark.parametrize(
+    "mutate,field,words",
+    [
+        (lambda d: d["instances"], None, "expected a JSON object at the top level"),
+        (lambda d: "a string", None, "expected a JSON object at the top level"),
+        (lambda d: {**d, "format": "shelf-instances/2"}, "format", "unsupported format"),
+        (lambda d: {k: v for k, v in d.items() if k != "instances"}, "instances", "missing key"),
+        (lambda d: {k: v for k, v in d.items() if k != "shelf"}, "shelf", "missing key"),
+        (lambda d: {**d, "instances": {"5-1-1": d["instances"][0]}}, "instances", "expected a list"),
+    ],
+)
 def test_wrong_top_level(paper_doc, tmp_path, mutate, field, words):
     err = _load_error(tmp_path, mutate(copy.deepcopy(paper_doc)))
     _assert_names(err, None, None, field, words)

@@ -63,7 +63,23 @@
       </body>
     </body>
   </worldbody>
+  <!--
+    Allowed self-contacts: exactly the pairs that overlap by construction. Each pair of
+    adjacent bodies shares a joint housing and its capsules overlap at every configuration
+    (100% of 2,000 uniform random configurations within the limits); no other pair overlaps
+    at more than about a quarter of them (link5/link7 at ~26%, only near the ends of joint6's
+    range: a real hand-forearm collision, kept). MuJoCo already drops parent-child pairs
+    itself (filterparent) except link0/link1, link0 being welded to the world; all are listed
+    so that this document alone states the allowed pairs.
+  -->
   <contact>
     <exclude body1="link0" body2="link1"/>
+    <exclude body1="link1" body2="link2"/>
+    <exclude body1="link2" body2="link3"/>
+    <exclude body1="link3" body2="link4"/>
+    <exclude body1="link4" body2="link5"/>
+    <exclude body1="link5" body2="link6"/>
+    <exclude body1="link6" body2="link7"/>
+    <exclude body1="link7" body2="tool"/>
   </contact>
 </mujoco>
