@@ -222,9 +222,16 @@ class World:
         return Observation(depth_m=depth, seg=seg, q=self.q, held_object=self.held, camera=self.camera, rgb=image)
 
     def close(self) -> None:
+        """Free the renderer's GL resources (the world stays usable; it renders anew on demand)."""
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+    def __enter__(self) -> "World":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def execute(self, motion: Motion) -> ExecutionResult:
         """Execute a motion step by step, auditing every step against ground truth.
