@@ -4,7 +4,13 @@ It renders observations, executes motions kinematically and audits every step ag
 ground truth. It implements :class:`jaxrecon.env.Environment`.
 """
 
-from sims.instances import (
+import os
+
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+    # Headless machine: render offscreen with EGL (must be chosen before mujoco is imported).
+    os.environ["MUJOCO_GL"] = "egl"
+
+from sims.instances import (  # noqa: E402
     CameraSpec,
     Instance,
     InstanceError,

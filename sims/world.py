@@ -476,6 +476,19 @@ class GroundTruth:
         """Teleport the robot (tests only): no interpolation, no audit."""
         self._w._set_q(np.asarray(q, float))
 
+    def set_object_pose(self, i: int, T_world_obj: np.ndarray) -> None:
+        """Teleport object i (tests only): (4, 4) pose of its centre in the shelf frame; no audit."""
+        w = self._w
+        T = np.asarray(T_world_obj, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_world_obj: expected shape (4, 4), got {T.shape}")
+        if w.held == i:
+            raise ValueError(f"object {i} is held; move the robot instead")
+        a = w._obj_qadr[i]
+        w.data.qpos[a : a + 3] = T[:3, 3]
+        w.data.qpos[a + 3 : a + 7] = _mat_to_quat(T[:3, :3])
+        mujoco.mj_kinematics(w.model, w.data)
+
     def contacts(self, min_depth_m: float = CONTACT_DEPTH_M) -> list[tuple[str, str, float]]:
         """All current contacts at least ``min_depth_m`` deep: (geom, geom, depth)."""
         m, d = self._w.model, self._w.data
