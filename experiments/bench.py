@@ -1,8 +1,8 @@
 """Benchmarks: ours beside a peer, in one process, medians of repeated runs.
 
-``jaxrecon bench [world|all] --json`` prints one JSON object
+``jaxrecon bench [world|perception|all] --json`` prints one JSON object
 ``{"<kernel>": {"ours_ms": ..., "peer": "<name>", "peer_ms": ..., "ratio": peer_ms / ours_ms}, ...}``.
-Later suites (perception, planning) register here as they land.
+Later suites (planning) register here as they land.
 """
 
 from __future__ import annotations
@@ -78,7 +78,14 @@ def bench_world(instances_path: Path, repeats: int = 50) -> dict:
     }
 
 
-SUITES = {"world": bench_world}
+def bench_perception(instances_path: Path, repeats: int = 50) -> dict:
+    """The perception suite (imported here: its modules import this one's timing helpers)."""
+    from experiments.bench_perception import bench_perception as run_perception
+
+    return run_perception(instances_path, repeats=repeats)
+
+
+SUITES = {"world": bench_world, "perception": bench_perception}
 
 
 def run(suite: str, instances_path: Path, repeats: int = 50) -> dict:

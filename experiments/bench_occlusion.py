@@ -129,10 +129,10 @@ def bench_occlusion(instances_path: Path, repeats: int = 50) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from experiments.cli import _default_instances
+    from experiments.cli import default_instances
 
     args = sys.argv[1:] if argv is None else argv
-    path = Path(args[0]) if args else _default_instances()
+    path = Path(args[0]) if args else default_instances()
     repeats = int(args[1]) if len(args) > 1 else 50
     print(json.dumps(bench_occlusion(path, repeats=repeats), indent=1))
     return 0

@@ -12,7 +12,7 @@ from pathlib import Path
 DEFAULT_INSTANCES = Path("..") / "shared" / "benchmarks" / "paper_instances.json"
 
 
-def _default_instances() -> Path:
+def default_instances() -> Path:
     """The paper's instance file: $JAXRECON_INSTANCES, else ../shared/benchmarks/ from the repo."""
     env = os.environ.get("JAXRECON_INSTANCES")
     if env:
@@ -24,7 +24,7 @@ def _default_instances() -> Path:
 def _load(path: str | None):
     from sims.instances import load_instances
 
-    p = Path(path) if path else _default_instances()
+    p = Path(path) if path else default_instances()
     if not p.exists():
         raise SystemExit(f"jaxrecon: instance file {p} not found (pass --instances FILE)")
     return load_instances(p)
@@ -79,7 +79,7 @@ def cmd_bench(args) -> int:
     """Run benchmarks, ours beside a peer, and print the results."""
     from experiments.bench import run
 
-    path = Path(args.instances) if args.instances else _default_instances()
+    path = Path(args.instances) if args.instances else default_instances()
     results = run(args.suite, path, repeats=args.repeats)
     if args.json:
         print(json.dumps(results))
@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="instance file to write")
     gen.set_defaults(func=cmd_generate)
     bench = sub.add_parser("bench", help="benchmarks, ours beside a peer (medians)")
-    bench.add_argument("suite", nargs="?", default="all", help="world or all (default all)")
+    bench.add_argument("suite", nargs="?", default="all", help="world, perception or all (default all)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--repeats", type=int, default=50)
     bench.add_argument("--instances", default=None, help="instance file (default: the paper's)")

@@ -1,0 +1,103 @@
+"""The robot's belief about the shelf: configuration and state pytree.
+
+The belief holds the workspace's net occlusion (every voxel never observed free), the occluding
+object of each voxel in the latest frame, one TSDF model per object slot, each object's status
+(hidden / partially revealed / fully revealed / reconstructed) and the latest frame's image cues.
+Object slot ``i`` models segmentation label ``i``; ``n_max`` bounds the number of objects.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxrecon.env import ShelfGeometry
+from jaxrecon.perception import occlusion, order, tsdf
+from jaxrecon.perception.grid import VoxelGrid
+
+
+@dataclasses.dataclass(frozen=True)
+class PerceptionConfig:
+    """Static settings of perception (hashable; a static field of the belief).
+
+    Attributes:
+      workspace: the workspace grid in the world (shelf) frame; 1 cm voxels over the interior by default.
+      n_max: number of object slots (the most objects the belief can hold).
+      object_grid: the shared per-object TSDF grid, centred on its frame (see :mod:`tsdf`).
+      trunc_m: TSDF truncation distance, metres.
+      max_weight: cap of the TSDF fusion weight.
+      free_margin_m: a voxel is observed free only this far in front of the observed surface, metres.
+      depth_eps_m: depth margin of the image-cue occlusion order, metres.
+      floor_z_m: height of the shelf floor's top, metres (objects stand on it).
+      front_margin_m: a new object's grid starts this far in front of (and keeps this margin ahead
+        of) its nearest visible point along +x, metres; room for a front part still hidden.
+      side_margin_m: margin kept between an object's visible points and its grid's other faces, metres.
+    """
+
+    workspace: VoxelGrid
+    n_max: int = 16
+    object_grid: VoxelGrid = dataclasses.field(default_factory=tsdf.object_grid)
+    trunc_m: float = tsdf.DEFAULT_TRUNC_VOXELS * tsdf.DEFAULT_VOXEL_M
+    max_weight: float = tsdf.DEFAULT_MAX_WEIGHT
+    free_margin_m: float = 0.5 * 3**0.5 * 0.01
+    depth_eps_m: float = order.DEPTH_EPS_M
+    floor_z_m: float = 0.0
+    front_margin_m: float = 0.05
+    side_margin_m: float = 0.012
+
+    @staticmethod
+    def for_shelf(shelf: ShelfGeometry, voxel_m: float = 0.01, **overrides) -> "PerceptionConfig":
+        """The default configuration for a shelf: a workspace grid of ``voxel_m`` voxels over its interior."""
+        workspace = VoxelGrid.covering(shelf.interior_low, shelf.interior_high, voxel_m)
+        settings = dict(
+            free_margin_m=occlusion.default_free_margin_m(workspace), floor_z_m=float(shelf.interior_low[2])
+        )
+        settings.update(overrides)
+        return PerceptionConfig(workspace=workspace, **settings)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Belief:
+    """Everything perception knows (a pytree; ``config`` is static).
+
+    Attributes:
+      net_occluded: (X, Y, Z) bool workspace voxels never observed free (occupied or occluded).
+      occluder: (X, Y, Z) int32 object whose surface each voxel lay behind in the latest frame, else -1.
+      models: per-object TSDF models (slot i models label i).
+      status: per-object statuses (seen, revealed, reconstructed, pixels).
+      moved: (n_max,) bool, the object has been carried: its grid pose follows the robot, no more recentring.
+      in_front: (n_max, n_max) int32 latest frame's "i in front of j at adjacent pixels" counts.
+      flags: latest frame's uncertainty flags per object.
+      frames: () int32 number of observations fused.
+      config: static settings.
+    """
+
+    net_occluded: jax.Array
+    occluder: jax.Array
+    models: tsdf.ObjectModels
+    status: order.ObjectStatus
+    moved: jax.Array
+    in_front: jax.Array
+    flags: order.UncertaintyFlags
+    frames: jax.Array
+    config: PerceptionConfig = dataclasses.field(metadata=dict(static=True))
+
+
+def init_belief(config: PerceptionConfig) -> Belief:
+    """The belief before any observation: everything occluded, no object known."""
+    n = config.n_max
+    false = jnp.zeros(n, dtype=bool)
+    return Belief(
+        net_occluded=occlusion.initial_net_occlusion(config.workspace),
+        occluder=jnp.full(config.workspace.shape, occlusion.NO_OCCLUDER, jnp.int32),
+        models=tsdf.init_models(n, config.object_grid, config.trunc_m, config.max_weight),
+        status=order.ObjectStatus.empty(n),
+        moved=false,
+        in_front=jnp.zeros((n, n), jnp.int32),
+        flags=order.UncertaintyFlags(robot=false, no_return=false, border=false, shelf=false, tie=false),
+        frames=jnp.zeros((), jnp.int32),
+        config=config,
+    )

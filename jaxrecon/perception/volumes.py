@@ -1,0 +1,126 @@
+"""Object volumes and occlusion spaces from the belief.
+
+* Conservative volume of an object: the voxels of its grid that are occupied or never observed
+  (``weight == 0`` or ``tsdf <= 0``): whatever the robot has not seen to be empty.
+* Optimistic volume: the voxels observed on or just behind its surface (``weight > 0`` and
+  ``tsdf <= 0``).
+* Direct occlusion space of an object (paper section 4): the workspace voxels never observed free
+  that lie behind the object's own pixels in the latest frame.
+* Remaining occluded volume: the workspace voxels never observed free, less those inside the
+  conservative volumes of reconstructed objects (their insides are known, not hidden).
+
+Object volumes live on the object grids; :func:`in_workspace` resamples them onto the workspace
+grid, dilated so that a workspace voxel is marked if its cube may meet a marked object voxel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from jaxrecon.perception.belief import Belief
+from jaxrecon.perception.grid import VoxelGrid
+from jaxrecon.perception.tsdf import ObjectModels
+
+
+@jax.jit
+def conservative(models: ObjectModels) -> jax.Array:
+    """(B, X, Y, Z) bool: occupied or never observed, on active slots' grids."""
+    active = (models.label >= 0)[:, None, None, None]
+    return active & ((models.weight == 0) | (models.tsdf <= 0))
+
+
+@jax.jit
+def conservative_in_shelf(belief: Belief) -> jax.Array:
+    """(B, X, Y, Z) bool: :func:`conservative`, cut to the workspace (the shelf interior) for the objects
+    that were never moved: an object standing where it was first seen lies inside the shelf."""
+    models, ws = belief.models, belief.config.workspace
+    centres = models.grid.centres()
+    R, t = models.T_world_grid[:, :3, :3], models.T_world_grid[:, :3, 3]
+    world = jnp.einsum("bij,xyzj->bxyzi", R, centres) + t[:, None, None, None, :]
+    lo = jnp.asarray(ws.origin_m, jnp.float32) - 0.5 * models.grid.voxel_m
+    hi = jnp.asarray(ws.high_m, jnp.float32) + 0.5 * models.grid.voxel_m
+    inside = jnp.all((world >= lo) & (world <= hi), axis=-1)
+    return conservative(models) & (inside | belief.moved[:, None, None, None])
+
+
+@jax.jit
+def optimistic(models: ObjectModels) -> jax.Array:
+    """(B, X, Y, Z) bool: observed on or behind the surface, on active slots' grids."""
+    active = (models.label >= 0)[:, None, None, None]
+    return active & (models.weight > 0) & (models.tsdf <= 0)
+
+
+def _dilate(mask: jax.Array, radius: int) -> jax.Array:
+    """(X, Y, Z) bool mask dilated by a (2r+1)^3 cube (separably: one axis at a time)."""
+    for axis in range(3):
+        n = mask.shape[axis]
+        padded = jnp.pad(mask, [(radius, radius) if a == axis else (0, 0) for a in range(3)])
+        out = mask
+        for k in range(2 * radius + 1):
+            out = out | jax.lax.slice_in_dim(padded, k, k + n, axis=axis)
+        mask = out
+    return mask
+
+
+def _sample_one(mask: jax.Array, T_world_grid: jax.Array, grid: VoxelGrid, workspace: VoxelGrid) -> jax.Array:
+    """Nearest-voxel lookup of one object mask at every workspace voxel centre."""
+    centres = workspace.centres()
+    R, t = T_world_grid[:3, :3], T_world_grid[:3, 3]
+    local = (centres - t) @ R  # R^T (p - t): workspace centres in the grid frame
+    idx, inside = grid.index_of(local)
+    idx = jnp.clip(idx, 0, jnp.asarray(grid.shape) - 1)
+    return inside & mask[idx[..., 0], idx[..., 1], idx[..., 2]]
+
+
+@jax.jit(static_argnames=("workspace", "cover"))
+def in_workspace(models: ObjectModels, masks: jax.Array, workspace: VoxelGrid, cover: bool = True) -> jax.Array:
+    """Resample object-grid masks onto the workspace grid.
+
+    Args:
+      models: the object models (their poses and grid).
+      masks: (B, X, Y, Z) bool masks on the object grids (e.g. :func:`conservative`).
+      workspace: the workspace grid (static).
+      cover: if True, dilate first so that every workspace voxel whose cube may meet a marked object
+        voxel is marked (for conservative volumes); if False, plain nearest-voxel sampling.
+
+    Returns:
+      (B, Xw, Yw, Zw) bool.
+    """
+    grid = models.grid
+    radius = math.ceil((0.5 * math.sqrt(3) * (workspace.voxel_m + grid.voxel_m)) / grid.voxel_m - 0.5) if cover else 0
+    dilated = jax.vmap(lambda m: _dilate(m, radius))(masks)
+    return jax.vmap(lambda m, T: _sample_one(m, T, grid, workspace))(dilated, models.T_world_grid)
+
+
+@jax.jit
+def direct_occlusion(belief: Belief) -> jax.Array:
+    """(n_max, X, Y, Z) bool: each object's direct occlusion space, net-occluded workspace voxels
+    behind its pixels in the latest frame."""
+    slots = jnp.arange(belief.config.n_max, dtype=jnp.int32)[:, None, None, None]
+    return belief.net_occluded[None] & (belief.occluder[None] == slots)
+
+
+@jax.jit
+def direct_occlusion_m3(belief: Belief) -> jax.Array:
+    """(n_max,) float32 volume of each object's direct occlusion space, cubic metres."""
+    n = belief.config.n_max
+    slot = jnp.where(belief.net_occluded & (belief.occluder >= 0), belief.occluder, n).ravel()
+    counts = jnp.zeros(n + 1, jnp.int32).at[slot].add(1)[:n]
+    return counts.astype(jnp.float32) * jnp.float32(belief.config.workspace.voxel_volume_m3)
+
+
+@jax.jit
+def remaining_occluded(belief: Belief) -> jax.Array:
+    """(X, Y, Z) bool: never observed free, and not inside a reconstructed object's conservative volume."""
+    known = in_workspace(belief.models, conservative_in_shelf(belief), belief.config.workspace)
+    known = jnp.any(known & belief.status.reconstructed[:, None, None, None], axis=0)
+    return belief.net_occluded & ~known
+
+
+def remaining_occluded_m3(belief: Belief) -> float:
+    """The workspace's remaining occluded volume, cubic metres."""
+    n = int(jnp.count_nonzero(remaining_occluded(belief)))
+    return n * belief.config.workspace.voxel_volume_m3

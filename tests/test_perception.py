@@ -1,0 +1,218 @@
+"""The perception step against ground truth: statuses, occlusion, object models and volumes.
+
+The property test drives generated scenes the way a robot would (extract a fully revealed
+object, turn it in front of the camera, put it back), moving objects by ground-truth teleports,
+and checks at every step that optimistic volumes lie inside the true shapes, that fully revealed
+objects lie inside their conservative volumes, and that every object, seen or not, lies inside
+the space perception has not observed free.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from jaxrecon.camera import Camera
+from jaxrecon.env import ShapeError
+from jaxrecon.perception import order, volumes
+from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.occlusion import occlusion_now
+from jaxrecon.perception.update import perceive
+from sims.generate import generate_instance_set
+from sims.geometry import points_inside
+from sims.world import World
+
+SENSING_CENTRE = np.array([-0.25, 0.0, 0.16])  # in front of the opening, in the camera's view
+
+
+def grid_centres_world(belief, slot: int) -> np.ndarray:
+    """(X, Y, Z, 3) world positions of a slot's voxel centres."""
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    return belief.models.grid.centres_np() @ T[:3, :3].T + T[:3, 3]
+
+
+def workspace_lookup(belief, mask: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Value of a workspace mask at the voxel containing each point (False outside the grid)."""
+    ws = belief.config.workspace
+    idx = np.floor((points - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.asarray(ws.shape)), axis=-1)
+    idx = np.clip(idx, 0, np.asarray(ws.shape) - 1)
+    return inside & mask[idx[..., 0], idx[..., 1], idx[..., 2]]
+
+
+def model_lookup(belief, mask: np.ndarray, slot: int, points: np.ndarray) -> np.ndarray:
+    """Value of a slot's object-grid mask at the voxel containing each world point."""
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    grid = belief.models.grid
+    local = (points - T[:3, 3]) @ T[:3, :3]
+    idx = np.floor((local - np.asarray(grid.origin_m)) / grid.voxel_m).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.asarray(grid.shape)), axis=-1)
+    idx = np.clip(idx, 0, np.asarray(grid.shape) - 1)
+    return inside & mask[idx[..., 0], idx[..., 1], idx[..., 2]]
+
+
+def interior_points(obj, T_world_obj: np.ndarray, spacing_m: float, shrink_m: float) -> np.ndarray:
+    """(N, 3) world points on a regular grid inside the object shrunk by ``shrink_m``."""
+    half = np.asarray(obj.size) / 2 if obj.shape == "box" else np.array([obj.radius, obj.radius, obj.height / 2])
+    axes = [np.arange(-h, h + 1e-9, spacing_m) for h in half]
+    local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    pts = local @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
+    return pts[points_inside(obj, T_world_obj, pts, pad_m=-shrink_m)]
+
+
+def check_volumes(world: World, belief, step: str) -> dict:
+    """Assert the volume properties at one step; returns counts for reporting."""
+    v = belief.models.grid.voxel_m
+    cons = np.asarray(volumes.conservative_in_shelf(belief))
+    opt = np.asarray(volumes.optimistic(belief.models))
+    net = np.asarray(belief.net_occluded)
+    status = np.asarray(order.status_codes(belief.status))
+    poses = world.truth.object_poses()
+    stats = {"revealed_checked": 0}
+    for i, obj in enumerate(world.instance.objects):
+        if belief.models.label[i] >= 0:
+            centres = grid_centres_world(belief, i)
+            # Optimistic inside the truth, at voxel resolution (within one voxel diagonal).
+            outside = opt[i] & ~points_inside(obj, poses[i], centres, pad_m=math.sqrt(3) * v)
+            assert not outside.any(), f"{step}: object {i}: {outside.sum()} optimistic voxels outside the object"
+            if status[i] >= order.REVEALED:
+                core = points_inside(obj, poses[i], centres, pad_m=-v)
+                missing = core & ~cons[i]
+                assert not missing.any(), f"{step}: object {i} (revealed): {missing.sum()} voxels not conservative"
+                stats["revealed_checked"] += 1
+        # Safety: every object, seen or not, lies in space never observed free or in its own
+        # conservative model (an object put back stands where the camera saw free space meanwhile).
+        ws = belief.config.workspace
+        pts = interior_points(obj, poses[i], spacing_m=0.004, shrink_m=ws.voxel_m)
+        in_ws = np.all((pts >= np.asarray(ws.origin_m)) & (pts < np.asarray(ws.high_m)), axis=-1)
+        pts = pts[in_ws]
+        covered = workspace_lookup(belief, net, pts)
+        if belief.models.label[i] >= 0:
+            covered |= model_lookup(belief, cons[i], i, pts)
+        assert covered.all(), f"{step}: object {i}: {(~covered).sum()} points inside it were observed free"
+    return stats
+
+
+def sensing_poses(T_old: np.ndarray, k: int) -> list[np.ndarray]:
+    """k poses of an object in front of the camera, turned about z and tilted."""
+    out = []
+    for j in range(k):
+        yaw, tilt = 2 * math.pi * j / k, (0.35 if j % 2 else -0.35)
+        cz, sz, ct, st = math.cos(yaw), math.sin(yaw), math.cos(tilt), math.sin(tilt)
+        Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+        Ry = np.array([[ct, 0, st], [0, 1, 0], [-st, 0, ct]])
+        T = np.eye(4)
+        T[:3, :3] = Ry @ Rz @ T_old[:3, :3]
+        T[:3, 3] = SENSING_CENTRE
+        out.append(T)
+    return out
+
+
+def run_scene(world: World, config: PerceptionConfig, views: int = 4) -> dict:
+    """Reconstruct every object the way a robot would, checking volumes at every step."""
+    belief = perceive(init_belief(config), world.observe())
+    stats = check_volumes(world, belief, "start")
+    done: set[int] = set()
+    steps = 1
+    for _ in range(len(world.instance.objects)):
+        free = np.asarray(order.extractable(belief.status, belief.in_front, belief.flags))
+        candidates = [i for i in np.flatnonzero(free) if i not in done]
+        if not candidates:
+            break
+        i = int(candidates[0])
+        T_start = world.truth.object_poses()[i]
+        T_grid = np.asarray(belief.models.T_world_grid[i], np.float64)
+        offset = np.linalg.inv(T_start) @ T_grid  # the grid in the object's frame, fixed while held
+        for T in [*sensing_poses(T_start, views), T_start]:
+            world.truth.set_object_pose(i, T)
+            obs = dataclasses.replace(world.observe(), held_object=i)
+            belief = perceive(belief, obs, T_world_grid_held=T @ offset)
+            steps += 1
+            stats = check_volumes(world, belief, f"object {i} at {np.round(T[:3, 3], 3)}")
+        belief = perceive(belief, world.observe())  # released where it was
+        belief = dataclasses.replace(belief, status=order.mark_reconstructed(belief.status, i))
+        steps += 1
+        stats["revealed_checked"] += check_volumes(world, belief, f"object {i} placed back")["revealed_checked"]
+        done.add(i)
+    stats.update(steps=steps, reconstructed=len(done), belief=belief)
+    return stats
+
+
+@pytest.fixture(scope="module")
+def generated():
+    return generate_instance_set(seed=11, scenarios=["5-1", "5-2", "5-3", "8-1", "8-3"], per_scenario=4)
+
+
+def test_volumes_hold_at_every_step_on_20_generated_scenes(generated):
+    assert len(generated) == 20
+    total_revealed = total_reconstructed = 0
+    remaining = []
+    for instance in generated:
+        with World(instance, generated.shelf, generated.camera) as world:
+            config = PerceptionConfig.for_shelf(world.shelf)
+            start = volumes.remaining_occluded_m3(perceive(init_belief(config), world.observe()))
+            stats = run_scene(world, config)
+            end = volumes.remaining_occluded_m3(stats["belief"])
+        assert end < start, instance.name
+        remaining.append(end / start)
+        total_revealed += stats["revealed_checked"]
+        total_reconstructed += stats["reconstructed"]
+    # The script must really have exercised the revealed-object checks and the sensing.
+    assert total_revealed > 100 and total_reconstructed > 40
+    assert np.median(remaining) < 0.6
+
+
+def test_first_frame_matches_the_kernels(paper):
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        obs = world.observe()
+        belief = perceive(init_belief(config), obs)
+    cam = Camera.from_info(obs.camera)
+    occluded, occluder = occlusion_now(config.workspace, cam, obs.depth_m, obs.seg, config.free_margin_m)
+    np.testing.assert_array_equal(belief.net_occluded, occluded)
+    np.testing.assert_array_equal(belief.occluder, occluder)
+    counts = np.bincount(obs.seg[obs.seg >= 0], minlength=config.n_max)
+    np.testing.assert_array_equal(belief.status.pixels, counts)
+    # A slot for every visible object, none for the hidden object 0.
+    np.testing.assert_array_equal(np.asarray(belief.models.label) >= 0, counts > 0)
+    assert counts[0] == 0 and order.status_codes(belief.status)[0] == order.HIDDEN
+    assert int(belief.frames) == 1
+    again = perceive(belief, obs)
+    np.testing.assert_array_equal(again.net_occluded, belief.net_occluded)
+    seen = np.asarray(belief.models.weight) > 0
+    np.testing.assert_array_equal(np.asarray(again.models.weight)[seen], 2 * np.asarray(belief.models.weight)[seen])
+
+
+def test_jit_and_eager_steps_agree(paper):
+    with World(paper.get("8-2-3"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        obs = world.observe()
+    jitted = perceive(init_belief(config), obs)
+    with jax.disable_jit():
+        eager = perceive(init_belief(config), obs)
+    np.testing.assert_array_equal(jitted.net_occluded, eager.net_occluded)
+    np.testing.assert_array_equal(jitted.models.label, eager.models.label)
+    np.testing.assert_allclose(jitted.models.T_world_grid, eager.models.T_world_grid, atol=1e-6)
+    np.testing.assert_allclose(jitted.models.tsdf, eager.models.tsdf, atol=1e-5)
+
+
+def test_bad_observations_are_refused(paper):
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        obs = world.observe()
+    belief = init_belief(config)
+    cases = [
+        (dataclasses.replace(obs, depth_m=obs.depth_m[:100]), "depth_m"),
+        (dataclasses.replace(obs, depth_m=np.where(obs.seg == 1, np.nan, obs.depth_m)), "depth_m"),
+        (dataclasses.replace(obs, depth_m=-obs.depth_m), "depth_m"),
+        (dataclasses.replace(obs, seg=obs.seg.astype(np.float32)), "seg"),
+        (dataclasses.replace(obs, seg=np.where(obs.seg == 1, 40, obs.seg)), "seg"),
+        (dataclasses.replace(obs, held_object=1), "T_world_grid_held"),
+    ]
+    for bad, name in cases:
+        with pytest.raises(ShapeError, match=name):
+            perceive(belief, bad)
