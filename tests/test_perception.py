@@ -216,3 +216,53 @@ def test_bad_observations_are_refused(paper):
     for bad, name in cases:
         with pytest.raises(ShapeError, match=name):
             perceive(belief, bad)
+
+
+def test_a_partly_hidden_objects_grid_grows_when_more_of_it_shows(paper):
+    """A wide box half hidden behind a narrow one: once the front box is gone, the wide box's grid
+    (here a small 14 cm one) recentres to hold its newly visible points, keeping what it had seen."""
+    from jaxrecon.perception.tsdf import object_grid
+    from sims.instances import Instance, ObjectSpec
+
+    front = ObjectSpec("box", (0.03, 0.05, 0.076), 0.0, size=(0.04, 0.06, 0.15))
+    wide = ObjectSpec("box", (0.16, 0.10, 0.046), 0.0, size=(0.06, 0.11, 0.09))
+    instance = Instance(name="half-hidden", n_objects=2, level=3, objects=(front, wide))
+    with World(instance, paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf, object_grid=object_grid(extent_m=0.14))
+        belief = perceive(init_belief(config), world.observe())
+        assert order.status_codes(belief.status)[1] == order.PARTIAL
+        T_before = np.asarray(belief.models.T_world_grid[1])
+        seen_before = grid_centres_world(belief, 1)[np.asarray(belief.models.weight[1]) > 0]
+        away = np.eye(4)
+        away[:3, 3] = [-0.3, -0.3, 0.2]  # the front box taken out of view of the wide one
+        world.truth.set_object_pose(0, away)
+        belief = perceive(belief, world.observe())
+        assert order.status_codes(belief.status)[1] == order.REVEALED
+        T_after = np.asarray(belief.models.T_world_grid[1])
+        assert abs(T_after[1, 3] - T_before[1, 3]) >= config.object_grid.voxel_m  # it moved along y
+        np.testing.assert_allclose(T_after[:3, :3], T_before[:3, :3])
+        # What was observed before and still lies in the grid is still observed, where it was.
+        in_grid = model_lookup(belief, np.ones(config.object_grid.shape, bool), 1, seen_before)
+        still = model_lookup(belief, np.asarray(belief.models.weight[1]) > 0, 1, seen_before[in_grid])
+        assert in_grid.mean() > 0.5 and still.mean() > 0.99
+        check_volumes(world, belief, "after growth")
+
+
+def test_workspace_resampling_matches_a_numpy_oracle(paper):
+    with World(paper.get("5-2-4"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        belief = perceive(init_belief(config), world.observe())
+    masks = np.asarray(volumes.conservative_in_shelf(belief))
+    got = np.asarray(volumes.in_workspace(belief.models, masks, config.workspace, cover=False))
+    centres = config.workspace.centres_np()
+    for slot in np.flatnonzero(np.asarray(belief.models.label) >= 0):
+        want = model_lookup(belief, masks[slot], slot, centres)
+        assert (got[slot] != want).mean() < 1e-3  # float32 vs float64 at voxel boundaries
+    covered = np.asarray(volumes.in_workspace(belief.models, masks, config.workspace, cover=True))
+    assert np.all(covered >= got)
+    # Covering: every workspace voxel whose cube holds a marked object voxel centre is marked.
+    for slot in np.flatnonzero(np.asarray(belief.models.label) >= 0):
+        pts = grid_centres_world(belief, int(slot))[masks[slot]]
+        ws = config.workspace
+        pts = pts[np.all((pts >= np.asarray(ws.origin_m)) & (pts < np.asarray(ws.high_m)), axis=-1)]
+        assert len(pts) > 100 and workspace_lookup(belief, covered[slot], pts).all()

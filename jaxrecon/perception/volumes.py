@@ -90,9 +90,14 @@ def in_workspace(models: ObjectModels, masks: jax.Array, workspace: VoxelGrid, c
       (B, Xw, Yw, Zw) bool.
     """
     grid = models.grid
-    radius = math.ceil((0.5 * math.sqrt(3) * (workspace.voxel_m + grid.voxel_m)) / grid.voxel_m - 0.5) if cover else 0
-    dilated = jax.vmap(lambda m: _dilate(m, radius))(masks)
-    return jax.vmap(lambda m, T: _sample_one(m, T, grid, workspace))(dilated, models.T_world_grid)
+    r = math.ceil((0.5 * math.sqrt(3) * (workspace.voxel_m + grid.voxel_m)) / grid.voxel_m - 0.5) if cover else 0
+    # Dilate into a grid padded by r voxels: workspace voxels just outside the object grid may meet it too.
+    padded_grid = VoxelGrid(
+        tuple(o - r * grid.voxel_m for o in grid.origin_m), grid.voxel_m, tuple(n + 2 * r for n in grid.shape)
+    )
+    padded = jnp.pad(masks, [(0, 0)] + [(r, r)] * 3)
+    dilated = jax.vmap(lambda m: _dilate(m, r))(padded)
+    return jax.vmap(lambda m, T: _sample_one(m, T, padded_grid, workspace))(dilated, models.T_world_grid)
 
 
 @jax.jit
