@@ -1,0 +1,1 @@
+"""Planning: belief collision checking, IK, motions, placements, info-gain sensing, primitives."""
