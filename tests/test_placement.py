@@ -1,0 +1,228 @@
+"""Placement sampling by convolution: numpy reference, hand-made cases, and ground truth on a paper instance."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrecon.env import ShapeError
+from jaxrecon.perception import order, volumes
+from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.grid import VoxelGrid
+from jaxrecon.perception.tsdf import init_models
+from jaxrecon.perception.update import perceive
+from jaxrecon.planning import placement as P
+from sims.instances import footprint_distance, footprint_polygon
+from sims.world import World
+
+YAWS = np.linspace(0.0, 2 * math.pi, 16, endpoint=False)
+
+
+def free_reference(cmap: np.ndarray, kernels: np.ndarray) -> np.ndarray:
+    """Loops: free[k, i, j] iff no on kernel cell (a, b) lands on a blocked or off-map cell (i+a-cx, j+b-cy)."""
+    X, Y = cmap.shape
+    K, kx, ky = kernels.shape
+    cx, cy = (kx - 1) // 2, (ky - 1) // 2
+    free = np.ones((K, X, Y), bool)
+    for k in range(K):
+        for a, b in zip(*np.nonzero(kernels[k])):
+            for i in range(X):
+                for j in range(Y):
+                    p, q = i + a - cx, j + b - cy
+                    if not (0 <= p < X and 0 <= q < Y) or cmap[p, q]:
+                        free[k, i, j] = False
+    return free
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_free_placements_match_numpy_reference_jit_and_eager(seed):
+    rng = np.random.default_rng(seed)
+    X, Y = rng.integers(4, 13, size=2)
+    kx, ky = 2 * rng.integers(0, 5, size=2) + 1  # up to 9 > some maps: kernels larger than the map too
+    cmap = rng.random((X, Y)) < 0.15
+    kernels = rng.random((5, kx, ky)) < 0.3
+    kernels[0] = False  # empty footprint: free everywhere
+    expected = free_reference(cmap, kernels)
+    got = np.asarray(P.free_placements(cmap, kernels))
+    with jax.disable_jit():
+        eager = np.asarray(P.free_placements(jnp.asarray(cmap), jnp.asarray(kernels)))
+    np.testing.assert_array_equal(got, expected)
+    np.testing.assert_array_equal(eager, expected)
+    assert got[0].all()
+
+
+def test_one_blocked_cell_excludes_exactly_its_neighbourhood():
+    cmap = np.zeros((10, 12), bool)
+    cmap[4, 7] = True
+    free = np.asarray(P.free_placements(cmap, np.ones((1, 3, 3), bool)))[0]
+    expected = np.zeros((10, 12), bool)
+    expected[1:-1, 1:-1] = True  # the kernel must stay on the map (off-map counts as blocked)
+    expected[3:6, 6:9] = False  # the 3x3 neighbourhood of the blocked cell
+    np.testing.assert_array_equal(free, expected)
+    # A single-cell kernel is free exactly off the blocked cell.
+    np.testing.assert_array_equal(np.asarray(P.free_placements(cmap, np.ones((1, 1, 1), bool)))[0], ~cmap)
+
+
+def synthetic_models(half_m=(0.03, 0.015, 0.05), centre=(0.15, 0.0, 0.10), yaw=0.3):
+    """One slot whose mask is a box of voxels in its grid, the grid turned by ``yaw`` about z."""
+    models = init_models(2)
+    c = models.grid.centres_np()
+    mask = np.all(np.abs(c) < np.asarray(half_m), axis=-1)
+    T = np.eye(4, dtype=np.float32)
+    T[:3, :3] = [[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]
+    T[:3, 3] = centre
+    models = dataclasses.replace(models, T_world_grid=models.T_world_grid.at[0].set(T), label=models.label.at[0].set(0))
+    masks = np.zeros((2, *models.grid.shape), bool)
+    masks[0] = mask
+    return models, masks, T
+
+
+def test_footprint_kernels_cover_every_voxel_point_and_stay_tight():
+    models, masks, T = synthetic_models()
+    kernels = np.asarray(P.footprints(models, 0, YAWS, cell_m=0.01, masks=masks))
+    c = P.kernel_half_cells(models.grid, 0.01)
+    assert kernels.shape == (16, 2 * c + 1, 2 * c + 1)
+    v = models.grid.voxel_m
+    # Dense points filling every marked voxel cube, as offsets from the reference point (world xy).
+    sub = (np.stack(np.meshgrid(*[np.linspace(-0.5, 0.5, 4)] * 3, indexing="ij"), -1).reshape(-1, 3)) * v
+    pts = (models.grid.centres_np()[masks[0]][:, None, :] + sub[None]).reshape(-1, 3) @ T[:3, :3].T
+    for k, yaw in enumerate(YAWS):
+        R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        q = pts[:, :2] @ R.T
+        cell = np.floor(q / 0.01 + 0.5).astype(int) + c
+        assert kernels[k][cell[:, 0], cell[:, 1]].all(), f"yaw {yaw}: a footprint point falls in an off cell"
+        # Tight: every on cell lies within one cell of a covered point.
+        need = np.zeros_like(kernels[k])
+        need[cell[:, 0], cell[:, 1]] = True
+        near = np.zeros_like(need)
+        for da in (-1, 0, 1):
+            for db in (-1, 0, 1):
+                near |= np.roll(np.roll(need, da, 0), db, 1)
+        assert not (kernels[k] & ~near).any()
+    # Tilted grids project conservatively too (the held object's case).
+    Ry = np.array([[math.cos(0.5), 0, math.sin(0.5)], [0, 1, 0], [-math.sin(0.5), 0, math.cos(0.5)]])
+    T2 = T.copy()
+    T2[:3, :3] = Ry @ T[:3, :3]
+    tilted = dataclasses.replace(models, T_world_grid=models.T_world_grid.at[0].set(T2))
+    ker = np.asarray(P.footprints(tilted, 0, YAWS, masks=masks))[0]
+    q = (models.grid.centres_np()[masks[0]][:, None, :] + sub[None]).reshape(-1, 3) @ T2[:3, :3].T
+    cell = np.floor(q[:, :2] / 0.01 + 0.5).astype(int) + c
+    assert ker[cell[:, 0], cell[:, 1]].all()
+
+
+def test_sampling_is_bounded_distinct_and_uniform():
+    grid = VoxelGrid((0.0, -0.4, 0.0), 0.01, (30, 80, 30))
+    yaws = YAWS[:8]
+    free = np.zeros((8, 30, 80), bool)
+    assert P.sample_placements(free, 10, jax.random.key(0), yaws, grid).shape == (0, 3)
+    free[3, 5, 7] = free[0, 0, 0] = free[7, 29, 79] = True
+    got = P.sample_placements(free, 10, jax.random.key(1), yaws, grid)
+    expected = P.placements_to_world([[0, 0, 0], [3, 5, 7], [7, 29, 79]], yaws, grid)
+    np.testing.assert_allclose(np.unique(got, axis=0), np.unique(expected, axis=0))
+    np.testing.assert_allclose(expected[1], [0.055, -0.325, yaws[3]])
+    # Uniform: each of 6 free placements is drawn about equally often, one draw per key.
+    free = np.zeros((8, 30, 80), bool)
+    cells = [(0, 1, 1), (1, 2, 3), (2, 10, 40), (5, 20, 5), (6, 29, 0), (7, 0, 79)]
+    for k, i, j in cells:
+        free[k, i, j] = True
+    keys = jax.random.split(jax.random.key(2), 1200)
+    idx, valid = jax.vmap(lambda key: P.sample_placement_indices(jnp.asarray(free), 1, key))(keys)
+    assert bool(valid.all())
+    counts = np.array([np.sum(np.all(np.asarray(idx)[:, 0] == c, axis=-1)) for c in cells])
+    assert counts.sum() == 1200 and counts.min() > 140 and counts.max() < 260
+    with pytest.raises(ShapeError, match="free"):
+        P.sample_placements(free[:, :10], 3, jax.random.key(0), yaws, grid)
+
+
+def test_input_validation_names_the_argument():
+    models, masks, _ = synthetic_models()
+    with pytest.raises(ShapeError, match="cmap"):
+        P.free_placements(np.zeros((3, 4, 5), bool), np.ones((1, 3, 3), bool))
+    with pytest.raises(ShapeError, match="kernels"):
+        P.free_placements(np.zeros((4, 5), bool), np.ones((1, 2, 3), bool))
+    with pytest.raises(ShapeError, match="yaws"):
+        P.footprints(models, 0, np.zeros((2, 2)))
+    with pytest.raises(ShapeError, match="slot"):
+        P.footprints(models, 5, YAWS)
+    with pytest.raises(ShapeError, match="masks"):
+        P.footprints(models, 0, YAWS, masks=masks[:, :3])
+
+
+@pytest.fixture(scope="module")
+def scene(paper):
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        belief = perceive(init_belief(config), world.observe())
+        return belief, world.truth.objects(), world.truth.object_poses(), world.shelf_spec
+
+
+def test_collision_map_margins_and_extra_masks(scene):
+    belief, *_ = scene
+    ws = belief.config.workspace
+    base = np.asarray(P.collision_map(belief, -1))
+    assert base.shape == ws.shape[:2] and base.dtype == bool
+    extra = np.zeros(ws.shape, bool)
+    extra[3:6, 40:44, 25] = True  # one voxel high is enough to block the columns
+    with_extra = np.asarray(P.collision_map(belief, -1, extra_occupied=extra))
+    assert with_extra[3:6, 40:44].all()
+    np.testing.assert_array_equal(with_extra | base, with_extra)
+    kw = dict(wall_margin_m=0.02, front_margin_m=0.01, clearance_m=0.01)
+    got = np.asarray(P.collision_map(belief, -1, extra_occupied=extra[None], **kw))
+    grown = np.pad(with_extra, 1)
+    grown = np.any([np.roll(np.roll(grown, a, 0), b, 1) for a in (-1, 0, 1) for b in (-1, 0, 1)], 0)[1:-1, 1:-1]
+    expected = grown.copy()
+    expected[28:] = expected[:, :2] = expected[:, -2:] = expected[0] = True
+    np.testing.assert_array_equal(got, expected)
+    # Excluding a slot frees no column its conservative volume does not cover; hidden floor layers drop out.
+    assert not (np.asarray(P.collision_map(belief, 1)) & ~base).any()
+    assert not (np.asarray(P.collision_map(belief, -1, hidden_min_height_m=0.05)) & ~base).any()
+    with pytest.raises(ShapeError, match="extra_occupied"):
+        P.collision_map(belief, -1, extra_occupied=extra[:, :, :5])
+    with pytest.raises(ShapeError, match="exclude_slot"):
+        P.collision_map(belief, 99)
+    with pytest.raises(ValueError, match="wall_margin_m"):
+        P.collision_map(belief, -1, wall_margin_m=-1.0)
+
+
+def inside_interior(obj, shelf) -> bool:
+    """The true footprint lies inside the shelf floor (walls at y = +-width/2, x = depth; opening at x = 0)."""
+    pts = footprint_polygon(obj)
+    if pts is None:
+        r = obj.radius
+        pts = np.asarray(obj.position[:2]) + np.array([[r, 0], [-r, 0], [0, r], [0, -r]])
+    lo, hi = shelf.low[:2], shelf.high[:2]
+    return bool(np.all(pts >= lo - 1e-9) and np.all(pts <= hi + 1e-9))
+
+
+@pytest.mark.parametrize("hidden_min_height_m", [0.0, 0.01])
+def test_sampled_placements_are_free_against_ground_truth(scene, hidden_min_height_m):
+    belief, truth, poses, shelf = scene
+    status = np.asarray(order.status_codes(belief.status))
+    cons = volumes.conservative_in_shelf(belief)
+    ws = belief.config.workspace
+    checked = 0
+    for slot in np.flatnonzero(status >= order.REVEALED):
+        slot = int(slot)
+        cmap = P.collision_map(belief, slot, hidden_min_height_m=hidden_min_height_m)
+        kernels = P.footprints(belief.models, slot, YAWS, cell_m=ws.voxel_m, masks=cons)
+        free = P.free_placements(cmap, kernels)
+        placements = P.sample_placements(free, 40, jax.random.key(slot), YAWS, ws)
+        assert len(placements) == min(40, int(free.sum()))
+        T_grid = np.asarray(belief.models.T_world_grid[slot], np.float64)
+        for p in placements:
+            T_obj = P.placed_pose(T_grid, p) @ np.linalg.inv(T_grid) @ poses[slot]  # the true object, carried along
+            moved = dataclasses.replace(
+                truth[slot], position=tuple(T_obj[:3, 3]), yaw=math.atan2(T_obj[1, 0], T_obj[0, 0])
+            )
+            assert inside_interior(moved, shelf), f"slot {slot} at {p}: off the floor or into a wall"
+            for j, other in enumerate(truth):
+                if j != slot:
+                    d = footprint_distance(moved, other)
+                    assert d > 0, f"slot {slot} at {p} overlaps object {j} (distance {d:.4f} m)"
+            checked += 1
+    assert checked >= 20, "too few placements to check: the test would be vacuous"
