@@ -1,8 +1,7 @@
 """Benchmarks: ours beside a peer, in one process, medians of repeated runs.
 
-``jaxrecon bench [world|perception|all] --json`` prints one JSON object
+``jaxrecon bench [world|perception|planning|all] --json`` prints one JSON object
 ``{"<kernel>": {"ours_ms": ..., "peer": "<name>", "peer_ms": ..., "ratio": peer_ms / ours_ms}, ...}``.
-Later suites (planning) register here as they land.
 """
 
 from __future__ import annotations
@@ -85,7 +84,14 @@ def bench_perception(instances_path: Path, repeats: int = 50) -> dict:
     return run_perception(instances_path, repeats=repeats)
 
 
-SUITES = {"world": bench_world, "perception": bench_perception}
+def bench_planning(instances_path: Path, repeats: int = 20) -> dict:
+    """The planning suite: info-gain scoring of 1024 sensing poses beside a numpy loop."""
+    from experiments.bench_infogain import bench_infogain
+
+    return bench_infogain(instances_path, repeats=repeats)
+
+
+SUITES = {"world": bench_world, "perception": bench_perception, "planning": bench_planning}
 
 
 def run(suite: str, instances_path: Path, repeats: int = 50) -> dict:

@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="instance file to write")
     gen.set_defaults(func=cmd_generate)
     bench = sub.add_parser("bench", help="benchmarks, ours beside a peer (medians)")
-    bench.add_argument("suite", nargs="?", default="all", help="world, perception or all (default all)")
+    bench.add_argument("suite", nargs="?", default="all", help="world, perception, planning or all (default all)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
     bench.add_argument("--repeats", type=int, default=50)
     bench.add_argument("--instances", default=None, help="instance file (default: the paper's)")

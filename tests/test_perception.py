@@ -266,3 +266,21 @@ def test_workspace_resampling_matches_a_numpy_oracle(paper):
         ws = config.workspace
         pts = pts[np.all((pts >= np.asarray(ws.origin_m)) & (pts < np.asarray(ws.high_m)), axis=-1)]
         assert len(pts) > 100 and workspace_lookup(belief, covered[slot], pts).all()
+
+
+def test_a_held_objects_grid_follows_the_given_pose_from_the_first_held_frame(paper):
+    """Taken straight to a sensing pose, the held object's grid is where the planner says, never
+    recentred onto its new image position (which a still object's grid would be)."""
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        belief = perceive(init_belief(config), world.observe())
+        i = 2
+        T_start = world.truth.object_poses()[i]
+        offset = np.linalg.inv(T_start) @ np.asarray(belief.models.T_world_grid[i], np.float64)
+        T_sense = sensing_poses(T_start, 4)[1]
+        world.truth.set_object_pose(i, T_sense)
+        held = perceive(belief, dataclasses.replace(world.observe(), held_object=i), T_world_grid_held=T_sense @ offset)
+    np.testing.assert_allclose(np.asarray(held.models.T_world_grid[i]), T_sense @ offset, atol=1e-5)
+    assert bool(held.moved[i]) and not bool(belief.moved[i])
+    seen_before = np.asarray(belief.models.weight[i]) > 0
+    assert np.all(np.asarray(held.models.weight[i])[seen_before] > 0)  # nothing it had seen was dropped

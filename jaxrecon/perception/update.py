@@ -215,6 +215,8 @@ def perceive(belief: Belief, obs: Observation, T_world_grid_held=None) -> Belief
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ShapeError(f"T_world_grid_held: expected a finite (4, 4) pose, got shape {T.shape}")
     depth, seg = jnp.asarray(depth), jnp.asarray(seg)
+    if held >= 0:  # a held object's grid follows the robot from now on: never recentre it
+        belief = dataclasses.replace(belief, moved=belief.moved.at[held].set(True))
     lo, hi, shift = slot_layout(belief, camera, depth, seg)
     if np.any(np.asarray(shift)):  # rare: an object still partly hidden shows more of itself
         belief = dataclasses.replace(belief, models=recentre_all(belief.models, shift))
