@@ -85,10 +85,12 @@ def bench_perception(instances_path: Path, repeats: int = 50) -> dict:
 
 
 def bench_planning(instances_path: Path, repeats: int = 20) -> dict:
-    """The planning suite: info-gain scoring of 1024 sensing poses beside a numpy loop."""
+    """The planning suite: info-gain scoring of 1024 sensing poses beside a numpy loop; motion queries
+    and IK-validated pose generation beside the paper's reported per-call times."""
     from experiments.bench_infogain import bench_infogain
+    from experiments.bench_planning import bench_planning as run_planning
 
-    return bench_infogain(instances_path, repeats=repeats)
+    return {**bench_infogain(instances_path, repeats=repeats), **run_planning(instances_path, repeats=repeats)}
 
 
 SUITES = {"world": bench_world, "perception": bench_perception, "planning": bench_planning}

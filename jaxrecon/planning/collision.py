@@ -197,6 +197,7 @@ class BeliefCollisionChecker:
         self._full = self._zone_field = None
         self._belief_kernel, self._held_kernel = _kernels(compiler_options)
         self._held = None
+        self._np_fields = None
 
     # ------------------------------------------------------------------ belief
 
@@ -228,6 +229,7 @@ class BeliefCollisionChecker:
             near = np.asarray(distance.build(target, ws, 0, self.touch_m + ws.voxel_m).dist_m) <= self.touch_m
             self._zone_field = distance.build((net & ~near) | others, ws, pad, cap)
         self._held = None
+        self._np_fields = None
         if held_slot is not None:
             T = np.asarray(T_tcp_grid, np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -298,6 +300,70 @@ class BeliefCollisionChecker:
         if q.shape != (self.robot.dof,):
             raise ShapeError(f"q: expected shape ({self.robot.dof},), got {q.shape}")
         return bool(self.check(q[None]).free[0])
+
+    def is_free_fast(self, q) -> bool:
+        """:meth:`is_free` for one (dof,) configuration (radians) without JAX dispatch (~80 us, not ~0.5 ms).
+
+        The same test in float64 numpy, made more conservative by ``FAST_SLACK_M`` (10 um) so that it
+        never calls free what :meth:`check` (float32) calls colliding. With ``held_slot`` set it is
+        :meth:`is_free`.
+        """
+        q = np.asarray(q, np.float64)
+        if q.shape != (self.robot.dof,) or not np.all(np.isfinite(q)):
+            raise ShapeError(f"q: expected a finite array of shape ({self.robot.dof},), got {q.shape}")
+        if self._full is None:
+            raise RuntimeError("BeliefCollisionChecker.is_free_fast: call update(belief) first")
+        if self._held is not None:
+            return self.is_free(q)
+        hit, gpos, gaxis, _ = self._kinematics(q[None])
+        if hit[0]:
+            return False
+        if self._np_fields is None:
+            self._np_fields = [_np_field(f) for f in (self._full, self._zone_field)]
+            self._np_samples = [
+                (np.asarray(z, np.float64), np.asarray(g), np.asarray(c, np.float64)) for z, g, c in self._samples
+            ]
+        for field, (z, geom, clear) in zip(self._np_fields, self._np_samples):
+            pts = gpos[0, geom] + gaxis[0, geom] * z[:, None]
+            near = _np_lower_bound(field, pts, nearest=True) - FAST_SLACK_M < clear  # <= the 8-centre bound
+            if np.any(near) and np.any(_np_lower_bound(field, pts[near]) - FAST_SLACK_M < clear[near]):
+                return False
+        return True
+
+
+#: Extra clearance of :meth:`BeliefCollisionChecker.is_free_fast` over :meth:`~BeliefCollisionChecker.check`, metres.
+FAST_SLACK_M = 1e-5
+
+
+def _np_field(field: distance.DistanceField) -> tuple:
+    g = field.grid
+    return (
+        np.asarray(field.dist_m, np.float64).reshape(-1),
+        np.asarray(g.origin_m, np.float64),
+        float(g.voxel_m),
+        np.asarray(g.shape),
+    )
+
+
+def _np_lower_bound(field: tuple, pts: np.ndarray, nearest: bool = False) -> np.ndarray:
+    """(N,) :func:`distance.lower_bound` in numpy for points (N, 3); its 'inside' box grown by a hair, so
+    that it never returns +inf where the JAX version is finite. ``nearest``: the bound from the nearest
+    of the 8 centres only (cheaper, never larger)."""
+    flat, origin, v, shape = field
+    us = (pts - origin) / v - 0.5  # (N, 3) continuous centre indices
+    inside = np.all((us >= -0.5 - 1e-4) & (us <= shape - 0.5 + 1e-4), axis=1)
+    if nearest:
+        c = np.clip(np.floor(us + 0.5), 0, shape - 1)
+        lin = (c @ np.array([shape[1] * shape[2], shape[2], 1.0])).astype(np.int64)
+        return np.where(inside, flat[lin] - v * np.sqrt(np.sum((us - c) ** 2, axis=1)), np.inf)
+    ids = np.floor(us)[:, :, None] + (0.0, 1.0)  # (N, 3, 2) the two centres around each coordinate
+    np.clip(ids, 0, (shape - 1)[:, None], out=ids)
+    sq = (us[:, :, None] - ids) ** 2
+    lin = ids * np.array([shape[1] * shape[2], shape[2], 1.0])[:, None]
+    L = lin[:, 0, :, None, None] + lin[:, 1, None, :, None] + lin[:, 2, None, None, :]  # (N, 2, 2, 2)
+    S = sq[:, 0, :, None, None] + sq[:, 1, None, :, None] + sq[:, 2, None, None, :]
+    best = np.max((flat[L.astype(np.int64)] - v * np.sqrt(S)).reshape(len(pts), 8), axis=1)
+    return np.where(inside, best, np.inf)
 
 
 def _quat_axis(quat: np.ndarray) -> np.ndarray:

@@ -1,0 +1,301 @@
+"""Joint-space motion planning (OMPL RRTConnect) and straight tcp lines, both densely re-checked.
+
+Every path this module returns is *dense*: consecutive waypoints differ by at most ``max_joint_step_rad``
+(default just under 1 degree) per joint and their tcps (by forward kinematics, world frame) by at most
+``max_tcp_step_m`` (default just under 1 cm), and every waypoint was checked free with
+:meth:`BeliefCollisionChecker.check` in one batch. A world that steps at <= 1 degree / 1 cm (``sims``)
+therefore executes exactly the configurations that were checked. OMPL's own edge validation (discrete,
+at ``resolution`` of the space's extent) only guides the search; it is never trusted.
+
+Configurations are (7,) or (T, 7) joint angles in radians in ``RobotInfo.joint_names`` order; poses are
+(4, 4) ``T_world_tcp`` in the world (shelf) frame, metres. The checker is configured by the caller
+(``update(belief, ignore_slot=..., held_slot=...)``) before planning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import numpy as np
+from ompl import base as ob
+from ompl import geometric as og
+from ompl import util as ou
+
+from jaxrecon.env import Motion, RobotInfo, ShapeError, SuctionEvent
+from jaxrecon.planning.collision import BeliefCollisionChecker
+from jaxrecon.planning.kinematics import RobotKinematics
+
+ou.setLogLevel(ou.LogLevel.LOG_NONE)
+
+#: Dense-path step bounds: a hair under the world's 1 degree per joint and 1 cm of tcp travel.
+MAX_JOINT_STEP_RAD = math.radians(1.0) * 0.98
+MAX_TCP_STEP_M = 0.01 * 0.98
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionResult:
+    """Outcome of a planning call.
+
+    Attributes:
+      path: (T, 7) dense joint path in radians, first row the start, or None on failure.
+      status: "ok", "start_invalid", "goal_invalid", "no_path", "recheck_failed" or (cartesian) "ik_failed".
+      reason: a human-readable explanation ("" when ok).
+      timings_s: wall seconds by phase: "plan", "simplify", "recheck" (cartesian: "ik", "recheck"), "total".
+      attempts: planner attempts used (seeds tried).
+    """
+
+    path: np.ndarray | None
+    status: str
+    reason: str = ""
+    timings_s: dict = dataclasses.field(default_factory=dict)
+    attempts: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def to_motion(path: np.ndarray, events: tuple[SuctionEvent, ...] = (), label: str = "") -> Motion:
+    """A :class:`Motion` of the (T, 7) joint path (radians) with suction ``events``."""
+    p = np.asarray(path, np.float64)
+    if p.ndim != 2 or p.shape[0] < 1 or not np.all(np.isfinite(p)):
+        raise ShapeError(f"path: expected a finite (T >= 1, dof) array, got shape {p.shape}")
+    return Motion(path=p, events=tuple(events), label=label)
+
+
+class MotionPlanner:
+    """RRTConnect in the joint-limit box with the belief checker as validity, plus straight tcp lines.
+
+    Args:
+      robot: the robot (joint limits).
+      checker: a belief collision checker, already ``update``-d by the caller.
+      kinematics: FK/IK of the tcp.
+      max_attempts: planner attempts (each a new seed and a finer OMPL resolution) when a dense
+        re-check finds a collision.
+      resolution: OMPL's state validity checking resolution, a fraction of the space's extent
+        (extent about 13 rad here; 0.003 is about 2.2 degrees).
+      simplify_steps: iterations of each of OMPL's vertex reduction and partial shortcutting (fixed
+        counts, not time: reproducible).
+      max_joint_step_rad, max_tcp_step_m: bounds of the dense path's steps.
+    """
+
+    def __init__(
+        self,
+        robot: RobotInfo,
+        checker: BeliefCollisionChecker,
+        kinematics: RobotKinematics,
+        *,
+        max_attempts: int = 3,
+        resolution: float = 0.003,
+        simplify_steps: int = 40,
+        max_joint_step_rad: float = MAX_JOINT_STEP_RAD,
+        max_tcp_step_m: float = MAX_TCP_STEP_M,
+    ):
+        self.robot, self.checker, self.kin = robot, checker, kinematics
+        self.max_attempts, self.resolution, self.simplify_steps = int(max_attempts), float(resolution), simplify_steps
+        self.max_joint_step_rad, self.max_tcp_step_m = float(max_joint_step_rad), float(max_tcp_step_m)
+        self.q_low, self.q_high = np.asarray(robot.q_low, np.float64), np.asarray(robot.q_high, np.float64)
+        self.dof = robot.dof
+
+    # ------------------------------------------------------------------ helpers
+
+    def _q(self, q, name: str) -> np.ndarray:
+        a = np.asarray(q, np.float64)
+        if a.shape != (self.dof,) or not np.all(np.isfinite(a)):
+            raise ShapeError(f"{name}: expected a finite array of shape ({self.dof},), got {a.shape}")
+        return a
+
+    def _endpoint_problem(self, q: np.ndarray) -> str:
+        """Why a start or goal configuration is unusable, or ""."""
+        if np.any(q < self.q_low - 1e-9) or np.any(q > self.q_high + 1e-9):
+            return "outside the joint limits"
+        r = self.checker.check(q[None])
+        if not r.free[0]:
+            parts = [k for k in ("shelf_or_self", "belief", "held") if getattr(r, k)[0]]
+            return "in collision (" + ", ".join(parts) + ")"
+        return ""
+
+    def densify(self, path: np.ndarray) -> np.ndarray:
+        """(N, 7) the waypoints of ``path`` (T, 7) with linear joint interpolation in between, every step
+        within ``max_joint_step_rad`` per joint and ``max_tcp_step_m`` of tcp travel (FK)."""
+        path = np.asarray(path, np.float64)
+        out = [path[:1]]
+        for qa, qb in zip(path[:-1], path[1:]):
+            n = max(1, math.ceil(np.max(np.abs(qb - qa)) / self.max_joint_step_rad))
+            for _ in range(30):
+                qs = qa + (np.arange(n + 1)[:, None] / n) * (qb - qa)
+                travel = np.max(np.linalg.norm(np.diff(self.kin.fk(qs)[:, :3, 3], axis=0), axis=1))
+                if travel <= self.max_tcp_step_m:
+                    break
+                n = math.ceil(n * travel / self.max_tcp_step_m * 1.05) + 1
+            out.append(qs[1:])
+        return np.vstack(out)
+
+    def recheck(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(dense (N, 7), free (N,) bool): :meth:`densify` and one batched check of every waypoint."""
+        dense = self.densify(path)
+        return dense, np.asarray(self.checker.check(dense).free)
+
+    # ------------------------------------------------------------------ joint space
+
+    def _setup(self, seed: int, resolution: float) -> og.SimpleSetup:
+        ou.RNG.setSeed(int(seed) % (2**31 - 2) + 1)  # before any OMPL object that samples
+        space = ob.RealVectorStateSpace(self.dof)
+        bounds = ob.RealVectorBounds(self.dof)
+        for j in range(self.dof):
+            bounds.setLow(j, float(self.q_low[j]))
+            bounds.setHigh(j, float(self.q_high[j]))
+        space.setBounds(bounds)
+        ss = og.SimpleSetup(space)
+        fast, dof = self.checker.is_free_fast, self.dof
+        ss.setStateValidityChecker(lambda s: fast(np.fromiter((s[j] for j in range(dof)), np.float64, dof)))
+        ss.getSpaceInformation().setStateValidityCheckingResolution(resolution)
+        ss.setPlanner(og.RRTConnect(ss.getSpaceInformation()))
+        space.setup()
+        return ss
+
+    def _state(self, ss: og.SimpleSetup, q: np.ndarray):
+        space = ss.getStateSpace()
+        s = space.allocState()
+        space.copyFromReals(s, [float(v) for v in q])
+        return s
+
+    def plan(self, q_start, q_goal, *, time_limit_s: float = 1.0, seed: int = 0) -> MotionResult:
+        """A dense, re-checked free joint path from ``q_start`` to ``q_goal`` (each (7,), radians).
+
+        RRTConnect (planning time bounded by what is left of ``time_limit_s``), deterministic
+        simplification, :meth:`densify` and a batched check; on a re-check collision, retry with the
+        next seed and half the resolution, up to ``max_attempts``. The same seed gives the same path
+        whenever the planner finishes within its time. Never raises for unreachable goals: see ``status``.
+        """
+        t0 = time.perf_counter()
+        qs, qg = self._q(q_start, "q_start"), self._q(q_goal, "q_goal")
+        timings = {"plan": 0.0, "simplify": 0.0, "recheck": 0.0}
+
+        def done(path, status, reason="", attempts=0) -> MotionResult:
+            timings["total"] = time.perf_counter() - t0
+            return MotionResult(path, status, reason, timings, attempts)
+
+        for q, name, status in ((qs, "start", "start_invalid"), (qg, "goal", "goal_invalid")):
+            problem = self._endpoint_problem(q)
+            if problem:
+                return done(None, status, f"{name} configuration {problem}")
+        deadline = t0 + float(time_limit_s)
+        reason = "no attempt within the time limit"
+        status = "no_path"
+        attempt = 0
+        while attempt < self.max_attempts and time.perf_counter() < deadline:
+            res = self.resolution / 2**attempt
+            attempt += 1
+            t = time.perf_counter()
+            ss = self._setup(seed * 7919 + attempt - 1, res)
+            ss.setStartAndGoalStates(self._state(ss, qs), self._state(ss, qg))
+            solved = ss.solve(max(1e-3, deadline - time.perf_counter()))
+            timings["plan"] += time.perf_counter() - t
+            if not ss.haveExactSolutionPath():
+                status, reason = "no_path", f"RRTConnect found no path ({solved}) within the time limit"
+                break
+            t = time.perf_counter()
+            path = ss.getSolutionPath()
+            simp = ss.getPathSimplifier()
+            simp.reduceVertices(path, self.simplify_steps)
+            simp.partialShortcutPath(path, self.simplify_steps)
+            simp.reduceVertices(path, self.simplify_steps)
+            wp = np.array([[path.getState(i)[j] for j in range(self.dof)] for i in range(path.getStateCount())])
+            wp[0], wp[-1] = qs, qg
+            timings["simplify"] += time.perf_counter() - t
+            t = time.perf_counter()
+            dense, free = self.recheck(wp)
+            timings["recheck"] += time.perf_counter() - t
+            if free.all():
+                return done(dense, "ok", "", attempt)
+            status = "recheck_failed"
+            reason = f"dense re-check: {int((~free).sum())} of {len(dense)} waypoints collide (attempt {attempt})"
+        return done(None, status, reason, attempt)
+
+    # ------------------------------------------------------------------ cartesian
+
+    def cartesian_path(
+        self,
+        q_start,
+        T_goal,
+        *,
+        step_m: float = 0.005,
+        keep_orientation: bool = True,
+        max_jump_rad: float = math.radians(5.0),
+    ) -> MotionResult:
+        """A straight tcp line from FK(``q_start``) to ``T_goal`` (4, 4, world frame), by IK waypoints
+        ``step_m`` apart (metres), each seeded by the previous one; then densified and re-checked.
+
+        ``keep_orientation``: hold the start's tcp rotation (``T_goal``'s rotation is ignored);
+        otherwise the rotation is interpolated (geodesic) to ``T_goal``'s. Fails ("ik_failed") if any
+        waypoint's IK fails or moves a joint by more than ``max_jump_rad`` from the previous waypoint.
+        """
+        t0 = time.perf_counter()
+        qs = self._q(q_start, "q_start")
+        Tg = np.asarray(T_goal, np.float64)
+        if Tg.shape != (4, 4) or not np.all(np.isfinite(Tg)):
+            raise ShapeError(f"T_goal: expected a finite (4, 4) pose, got shape {Tg.shape}")
+        if not step_m > 0:
+            raise ValueError(f"step_m: must be > 0, got {step_m}")
+        timings = {"ik": 0.0, "recheck": 0.0}
+
+        def done(path, status, reason="") -> MotionResult:
+            timings["total"] = time.perf_counter() - t0
+            return MotionResult(path, status, reason, timings, 1)
+
+        problem = self._endpoint_problem(qs)
+        if problem:
+            return done(None, "start_invalid", f"start configuration {problem}")
+        T0 = self.kin.fk(qs[None])[0]
+        p0, p1 = T0[:3, 3], Tg[:3, 3]
+        n = max(1, math.ceil(np.linalg.norm(p1 - p0) / step_m))
+        R_rel = T0[:3, :3].T @ (T0[:3, :3] if keep_orientation else Tg[:3, :3])
+        axis, angle = _log_rotation(R_rel)
+        n = max(n, math.ceil(angle / math.radians(2.0)))
+        path, q = [qs], qs
+        for k in range(1, n + 1):
+            s = k / n
+            T = np.eye(4)
+            T[:3, :3] = T0[:3, :3] @ _exp_rotation(axis, s * angle)
+            T[:3, 3] = p0 + s * (p1 - p0)
+            t = time.perf_counter()
+            r = self.kin.ik(T[None], q_seed=q, restarts=0)
+            timings["ik"] += time.perf_counter() - t
+            if not r.ok[0]:
+                return done(None, "ik_failed", f"IK failed at waypoint {k} of {n}")
+            jump = float(np.max(np.abs(r.q[0] - q)))
+            if jump > max_jump_rad:
+                return done(None, "ik_failed", f"IK jumped {math.degrees(jump):.1f} deg at waypoint {k} of {n}")
+            q = r.q[0]
+            path.append(q)
+        t = time.perf_counter()
+        dense, free = self.recheck(np.array(path))
+        timings["recheck"] = time.perf_counter() - t
+        if not free.all():
+            first = int(np.flatnonzero(~free)[0])
+            return done(
+                None, "recheck_failed", f"{int((~free).sum())} of {len(dense)} waypoints collide, first {first}"
+            )
+        return done(dense, "ok")
+
+
+def _log_rotation(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """(unit axis (3,), angle in [0, pi]) of a rotation matrix (axis arbitrary for angle 0)."""
+    angle = float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return np.array([0.0, 0.0, 1.0]), 0.0
+    if np.linalg.norm(w) < 1e-9:  # angle near pi: the axis from the symmetric part
+        M = (R + np.eye(3)) / 2.0
+        a = M[:, int(np.argmax(np.diag(M)))]
+        return a / np.linalg.norm(a), angle
+    return w / np.linalg.norm(w), angle
+
+
+def _exp_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (Rodrigues)."""
+    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K

@@ -1,0 +1,132 @@
+"""Motion planning (jaxrecon.planning.motion): an OMPL path home -> pre-grasp and a straight approach,
+both densely re-checked free and executed with zero ground-truth collisions; determinism; failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxrecon.env import Motion
+from jaxrecon.perception import volumes
+from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.update import perceive
+from jaxrecon.planning.collision import BeliefCollisionChecker
+from jaxrecon.planning.kinematics import RobotKinematics
+from jaxrecon.planning.motion import MAX_JOINT_STEP_RAD, MAX_TCP_STEP_M, MotionPlanner, MotionResult, to_motion
+from sims.world import World
+
+# Tool horizontal, pointing into the shelf (+x world): tcp z = +x, tcp y = +y, tcp x = -z.
+R_INTO_SHELF = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+
+
+def front_target(belief, slot: int) -> tuple[float, np.ndarray]:
+    """(x of the slot's conservative front face, (3,) the face's centre), world frame."""
+    cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
+    opt = np.asarray(volumes.optimistic(belief.models))[slot]
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    g = belief.models.grid
+    world = g.centres_np() @ T[:3, :3].T + T[:3, 3]
+    front = world[cons][:, 0].min() - g.voxel_m / 2
+    face = world[opt & (world[..., 0] < front + 0.02)]
+    return float(front), np.array([front, face[:, 1].mean(), face[:, 2].mean()])
+
+
+def pose(p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R_INTO_SHELF, p
+    return T
+
+
+@pytest.fixture(scope="module")
+def scene(paper):
+    world = World(paper.get("5-1-1"), paper.shelf, paper.camera)
+    belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
+    checker = BeliefCollisionChecker(world.robot, world.shelf).update(belief)
+    kin = RobotKinematics(world.robot)
+    planner = MotionPlanner(world.robot, checker, kin)
+    # A revealed object whose pre-grasp (tcp 5 cm in front of its face) has a free IK solution.
+    for slot in np.flatnonzero(np.asarray(belief.status.revealed)):
+        front, face = front_target(belief, int(slot))
+        ik = kin.ik(pose(face - [0.05, 0, 0])[None], q_seed=world.robot.q_home)
+        if ik.ok[0] and checker.check(ik.q).free[0]:
+            break
+    else:
+        pytest.fail("no revealed object with a free pre-grasp configuration")
+    yield world, belief, checker, kin, planner, int(slot), face, ik.q[0]
+    world.close()
+
+
+def assert_dense(kin, path):
+    assert np.max(np.abs(np.diff(path, axis=0))) <= MAX_JOINT_STEP_RAD + 1e-12
+    assert np.max(np.linalg.norm(np.diff(kin.fk(path)[:, :3, 3], axis=0), axis=1)) <= MAX_TCP_STEP_M + 1e-9
+
+
+def test_plan_pregrasp_and_approach_execute_without_collisions(scene):
+    world, belief, checker, kin, planner, slot, face, q_pre = scene
+    q_home = world.robot.q_home
+    res = planner.plan(q_home, q_pre, time_limit_s=2.0, seed=0)
+    assert isinstance(res, MotionResult) and res.status == "ok", res.reason
+    assert set(res.timings_s) >= {"plan", "simplify", "recheck"}
+    np.testing.assert_allclose(res.path[0], q_home)
+    np.testing.assert_allclose(res.path[-1], q_pre)
+    assert_dense(kin, res.path)
+    assert checker.check(res.path).free.all()
+    world.execute(to_motion(res.path, label="to pre-grasp"))
+    assert world.audit.collisions == []
+    # Straight approach to 1 cm from the face, the target exempt for the cup zone.
+    checker.update(belief, ignore_slot=slot)
+    try:
+        T_goal = pose(face - [0.01, 0, 0])
+        app = planner.cartesian_path(world.q, T_goal, step_m=0.005)
+        assert app.status == "ok", app.reason
+        assert_dense(kin, app.path)
+        tcp = kin.fk(app.path)[:, :3, 3]
+        np.testing.assert_allclose(tcp[-1], T_goal[:3, 3], atol=2e-3)
+        d = tcp - tcp[0]
+        u = (T_goal[:3, 3] - tcp[0]) / np.linalg.norm(T_goal[:3, 3] - tcp[0])
+        assert np.max(np.linalg.norm(d - (d @ u)[:, None] * u, axis=1)) < 2e-3  # a straight line
+        motion = to_motion(app.path, label="approach")
+        assert isinstance(motion, Motion) and motion.label == "approach"
+        world.execute(motion)
+        assert world.audit.collisions == []
+        # Without the exemption the last waypoints touch the target's clearance: refused.
+        checker.update(belief)
+        back = planner.cartesian_path(world.q, pose(face - [0.05, 0, 0]))
+        assert back.status == "start_invalid"
+    finally:
+        checker.update(belief)
+
+
+def test_same_seed_same_path(scene):
+    world, _, _, _, planner, _, _, q_pre = scene
+    a = planner.plan(world.robot.q_home, q_pre, seed=3)
+    b = planner.plan(world.robot.q_home, q_pre, seed=3)
+    assert a.ok and b.ok
+    np.testing.assert_array_equal(a.path, b.path)
+
+
+def test_impossible_queries_fail_with_a_status(scene):
+    world, belief, checker, kin, planner, slot, face, q_pre = scene
+    q_home = world.robot.q_home
+    # A goal with the tcp inside the object: the checker reports it colliding.
+    ik = kin.ik(pose(face + [0.02, 0, 0])[None], q_seed=q_pre)
+    assert ik.ok[0] and not checker.check(ik.q).free[0]
+    r = planner.plan(q_home, ik.q[0], seed=0)
+    assert r.status == "goal_invalid" and r.path is None and "collision" in r.reason
+    r = planner.plan(ik.q[0], q_home, seed=0)
+    assert r.status == "start_invalid"
+    r = planner.plan(q_home, world.robot.q_high + 0.1)
+    assert r.status == "goal_invalid" and "limits" in r.reason
+    # A valid goal with a tiny time limit: returns a failure status, never hangs.
+    r = planner.plan(q_home, q_pre, time_limit_s=1e-4, seed=0)
+    assert r.status == "no_path" and r.path is None
+    # A cartesian line through the object stops at the re-check.
+    checker.update(belief, ignore_slot=slot)
+    try:
+        start = kin.ik(pose(face - [0.05, 0, 0])[None], q_seed=q_pre).q[0]
+        r = planner.cartesian_path(start, pose(face + [0.06, 0, 0]))
+        assert r.status in ("recheck_failed", "ik_failed") and r.path is None
+    finally:
+        checker.update(belief)
+    with pytest.raises(ValueError, match="q_start"):
+        planner.plan(np.zeros(6), q_home)
