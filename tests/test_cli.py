@@ -10,25 +10,15 @@ import numpy as np
 from PIL import Image
 
 
+def run_demo(paper_path, instance: str, out) -> subprocess.CompletedProcess:
+    """``python -m experiments demo`` on one paper instance, bounded in time."""
+    command = [sys.executable, "-m", "experiments", "demo", "--instances", str(paper_path), "--instance", instance]
+    return subprocess.run([*command, "--out", str(out)], capture_output=True, text=True, timeout=120)
+
+
 def test_demo_writes_rgb_depth_and_segmentation(tmp_path, paper_path):
     out = tmp_path / "demo"
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "experiments",
-            "demo",
-            "--instances",
-            str(paper_path),
-            "--instance",
-            "5-1-1",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    result = run_demo(paper_path, "5-1-1", out)
     assert result.returncode == 0, result.stderr
     for name in ("camera_rgb.png", "camera_depth.png", "camera_seg.png"):
         image = np.asarray(Image.open(out / name))
@@ -43,22 +33,6 @@ def test_demo_writes_rgb_depth_and_segmentation(tmp_path, paper_path):
 
 
 def test_demo_names_an_unknown_instance(tmp_path, paper_path):
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "experiments",
-            "demo",
-            "--instances",
-            str(paper_path),
-            "--instance",
-            "9-9-9",
-            "--out",
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    result = run_demo(paper_path, "9-9-9", tmp_path)
     assert result.returncode == 2
     assert "9-9-9" in result.stderr
