@@ -1,0 +1,321 @@
+"""The planner's primitives (paper section 5): ``reconstruct(i)`` and ``rearrange(i)``, a thin imperative layer
+over the perception, collision, motion, placement and info-gain kernels.
+
+Every primitive returns a :class:`PrimitiveResult`; ordinary failure (no IK, no path, a refused suction event)
+never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is decided here:
+
+* Only a fully revealed object that is extractable now (an ODG sink) is touched (invariant 1).
+* Every free-space motion comes from :class:`MotionPlanner` (dense, re-checked); every straight line from
+  ``cartesian_path`` (dense, re-checked) with the checker configured for what is held (invariant 2).
+* The extraction is a straight tcp line along -x (the shelf's outward normal) checked with the held object's
+  conservative volume against unrevealed space and the other objects (invariant 3).
+* The 2 cm vertical lift after attaching (and the matching lowering before detaching) cannot be checked with
+  the held-object checker: at rest the held volume's bottom voxels straddle the floor. It is checked instead
+  by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
+  pose by the full held check, and (c) the space the held volume sweeps into, the column of each grid column
+  of the conservative volume from its top up by the lift, which must be free of never-observed-free space and
+  of other objects (the volume's own space is the object's).
+
+Known-empty prior: an object standing where it was first seen lies inside the shelf
+(``volumes.conservative_in_shelf`` cuts its conservative volume to the workspace). When it is grasped, the grid
+voxels outside the workspace at that pose are marked observed-empty in its model, so the cut survives once the
+object moves (they cannot hold it: it stood in the shelf).
+
+Object-size PRIOR (an assumption): at grasp time, the held slot's grid voxels more than
+``ReconstructConfig.assumed_max_depth_m`` (default 0.16 m, above the footprint diagonal of every benchmark
+object, at most 11 x 11 cm) behind its observed front surface along +x are marked observed-empty as well
+(``mark_outside_empty(front_x=, max_depth_m=)``); without it the camera shadow makes the held volume so deep
+that no straight extraction of the arm can get it out of the shelf. Set it to None to disable the prior.
+
+Recovery: when a phase after the attach fails, the executed straight segments are reversed (each re-checked)
+down to the grasp pose, the object is detached and the tool retreats; if even that cannot be planned the
+result says the object is still held.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrecon.env import Environment
+from jaxrecon.perception import order, volumes
+from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
+from jaxrecon.perception.update import perceive
+from jaxrecon.planning.collision import BeliefCollisionChecker
+from jaxrecon.planning.kinematics import RobotKinematics
+from jaxrecon.planning.motion import MotionPlanner, to_motion
+
+#: Tool horizontal, pointing into the shelf (+x world): tcp z = +x, tcp y = +y, tcp x = -z.
+R_INTO_SHELF = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+PHASES = ("perception", "motion_planning", "ik", "pose_generation", "info_gain", "execution")
+
+
+@dataclasses.dataclass
+class PrimitiveResult:
+    """Outcome of a primitive: ``status`` "ok", "refused" (preconditions unmet, nothing moved) or "failed"."""
+
+    status: str
+    reason: str
+    belief: Belief
+    timings_s: dict
+    motions: int = 0
+    details: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+@dataclasses.dataclass
+class Planner:
+    """The planning context: the world interface, kinematics, checker, motion planner, belief and randomness.
+
+    Attributes:
+      held_slot, T_tcp_grid: the held object's slot and its grid pose in the tcp frame (None when not holding).
+      time_limit_s: planning time limit per motion-planning call.
+    """
+
+    env: Environment
+    kin: RobotKinematics
+    checker: BeliefCollisionChecker
+    motion: MotionPlanner
+    belief: Belief
+    rng: np.random.Generator
+    key: jax.Array
+    held_slot: int | None = None
+    T_tcp_grid: np.ndarray | None = None
+    time_limit_s: float = 3.0
+    timings_s: dict = dataclasses.field(default_factory=lambda: {k: 0.0 for k in PHASES})
+    motions: int = 0
+
+    @staticmethod
+    def create(env: Environment, seed: int = 0, belief: Belief | None = None, **config) -> "Planner":
+        """A context for ``env``; senses once when no belief is given."""
+        robot = env.robot
+        kin = RobotKinematics(robot)
+        checker = BeliefCollisionChecker(robot, env.shelf)
+        b = init_belief(PerceptionConfig.for_shelf(env.shelf)) if belief is None else belief
+        ctx = Planner(env, kin, checker, MotionPlanner(robot, checker, kin), b, np.random.default_rng(seed),
+                      jax.random.key(seed), **config)  # fmt: skip
+        if belief is None:
+            ctx.sense()
+        return ctx
+
+    @contextlib.contextmanager
+    def timed(self, phase: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings_s[phase] = self.timings_s.get(phase, 0.0) + time.perf_counter() - t
+
+    def q(self) -> np.ndarray:
+        return np.asarray(self.env.observe().q, np.float64)
+
+    def sense(self) -> Belief:
+        """Observe and fuse; while holding, the held grid's pose is ``T_world_tcp(q) @ T_tcp_grid``."""
+        with self.timed("perception"):
+            obs = self.env.observe()
+            T = None
+            if obs.held_object is not None:
+                if self.T_tcp_grid is None or obs.held_object != self.held_slot:
+                    raise RuntimeError(f"sense: holding object {obs.held_object} without a known grasp")
+                T = self.kin.fk(np.asarray(obs.q)[None])[0] @ self.T_tcp_grid
+            self.belief = perceive(self.belief, obs, T_world_grid_held=T)
+            jax.block_until_ready(self.belief.net_occluded)
+        return self.belief
+
+    def split_key(self) -> jax.Array:
+        self.key, k = jax.random.split(self.key)
+        return k
+
+    def execute(self, path: np.ndarray, label: str, events=()) -> str:
+        """Execute a dense checked path; "" or why it failed (the world's refusal is reported, not raised)."""
+        with self.timed("execution"):
+            try:
+                r = self.env.execute(to_motion(path, tuple(events), label))
+            except Exception as e:  # the world's refusals (suction, malformed): a failure status, not a crash
+                return f"{label}: {type(e).__name__}: {e}"
+            finally:
+                self.motions += 1
+        return "" if r.completed else f"{label}: stopped early: {r.message}"
+
+    def plan(self, q_goal: np.ndarray, label: str) -> tuple[np.ndarray | None, str]:
+        with self.timed("motion_planning"):
+            r = self.motion.plan(self.q(), q_goal, time_limit_s=self.time_limit_s, seed=int(self.rng.integers(1 << 30)))
+        return (r.path, "") if r.ok else (None, f"{label}: {r.status}: {r.reason}")
+
+    def line(self, T_goal: np.ndarray, label: str, q_start=None) -> tuple[np.ndarray | None, str]:
+        with self.timed("motion_planning"):
+            q0 = self.q() if q_start is None else q_start
+            r = self.motion.cartesian_path(q0, T_goal, step_m=0.005)
+        return (r.path, "") if r.ok else (None, f"{label}: {r.status}: {r.reason}")
+
+    def free_ik(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, n_seeds: int = 32) -> np.ndarray | None:
+        """A configuration reaching ``T_world_tcp`` that the checker (as configured) finds free, nearest to
+        ``q_seed`` among solutions from the seed and ``n_seeds - 1`` random seeds; None if there is none."""
+        lo, hi = self.kin.q_low, self.kin.q_high
+        seeds = np.vstack([q_seed, self.rng.uniform(lo, hi, (n_seeds - 1, len(lo)))])
+        with self.timed("ik"):
+            ik = self.kin.ik(np.repeat(T_world_tcp[None], n_seeds, 0), q_seed=seeds, restarts=1)
+        if not ik.ok.any():
+            return None
+        qs = ik.q[ik.ok]
+        with self.timed("motion_planning"):
+            free = np.asarray(self.checker.check(qs).free)
+        if not free.any():
+            return None
+        qs = qs[free]
+        return qs[np.argmin(np.linalg.norm(qs - q_seed, axis=1))]
+
+    def recheck(self, path: np.ndarray) -> bool:
+        with self.timed("motion_planning"):
+            return bool(np.all(self.checker.check(path).free))
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+
+def slot_points(belief: Belief, slot: int, mask: np.ndarray, T_world_grid=None) -> np.ndarray:
+    """(N, 3) world centres of a slot's marked grid voxels (at ``T_world_grid``, default its belief pose)."""
+    T = np.asarray(belief.models.T_world_grid[slot] if T_world_grid is None else T_world_grid, np.float64)
+    return belief.models.grid.centres_np()[np.asarray(mask)] @ T[:3, :3].T + T[:3, 3]
+
+
+def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
+    """(3,) the centre of the observed front face: x of the optimistic volume's front (voxel face), y and z the
+    mean of its front layer's voxels; None if nothing was observed."""
+    opt = np.asarray(volumes.optimistic(belief.models))[slot]
+    p = slot_points(belief, slot, opt)
+    if len(p) == 0:
+        return None
+    v = belief.models.grid.voxel_m
+    front = p[:, 0].min()
+    face = p[p[:, 0] < front + 1.5 * v]
+    return np.array([front - v / 2, face[:, 1].mean(), face[:, 2].mean()])
+
+
+def tcp_pose(p) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R_INTO_SHELF, p
+    return T
+
+
+def workspace_cons(belief: Belief) -> np.ndarray:
+    """(n_max, X, Y, Z) conservative volumes on the workspace (covering)."""
+    cons = volumes.conservative_in_shelf(belief)
+    return np.asarray(volumes.in_workspace(belief.models, cons, belief.config.workspace, cover=True))
+
+
+def _ws_lookup(belief: Belief, mask_ws: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: the workspace voxel of each point is marked (points outside the workspace: False)."""
+    ws = belief.config.workspace
+    idx = np.floor((pts - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.asarray(ws.shape)), axis=1)
+    out = np.zeros(len(pts), bool)
+    i = idx[inside]
+    out[inside] = mask_ws[i[:, 0], i[:, 1], i[:, 2]]
+    return out
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    out = mask.copy()
+    for axis in range(3):
+        cur = out.copy()
+        for s in range(1, r + 1):
+            cur |= np.roll(out, s, axis) | np.roll(out, -s, axis)  # wrap-around only adds (conservative)
+        out = cur
+    return out
+
+
+def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
+    """Why lifting ``slot`` (at its belief pose) by ``lift_m`` would move it into unsafe space, or "".
+
+    The swept space beyond the volume's own is, per grid column (the grid is axis-aligned with world z), the
+    voxels from the column's top up by ``lift_m``; each must lie in a workspace voxel at least one voxel away
+    from never-observed-free space (other than this object's) and from every other object's volume.
+    """
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-6):
+        return "the grid is not upright"
+    cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
+    g = belief.models.grid
+    top = np.where(cons.any(axis=2), cons.shape[2] - 1 - np.argmax(cons[:, :, ::-1], axis=2), -1)
+    n = math.ceil(lift_m / g.voxel_m) + 1
+    cols = np.argwhere(top >= 0)
+    if len(cols) == 0:
+        return "no conservative volume"
+    ext = [np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)]
+    ext = np.concatenate(ext)
+    local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
+    pts = local @ T[:3, :3].T + T[:3, 3]
+    cons_ws = workspace_cons(belief)
+    others = np.delete(cons_ws, slot, axis=0).any(axis=0)
+    hidden = np.asarray(belief.net_occluded) & ~cons_ws[slot]
+    bad = _ws_lookup(belief, _dilate(others | hidden, 1), pts)
+    if bad.any():
+        return f"{int(bad.sum())} of {len(pts)} voxels swept by the lift meet hidden space or another object"
+    return ""
+
+
+def mark_outside_empty(
+    belief: Belief, slot: int, front_x: float | None = None, max_depth_m: float | None = None
+) -> Belief:
+    """The belief with ``slot``'s grid voxels outside the workspace (at its current, unmoved pose) observed
+    empty: the object stood inside the shelf (see the module docs). Only for an unmoved slot.
+
+    PRIOR (an assumption, not an observation): with ``front_x`` (world x of the observed front surface) and
+    ``max_depth_m`` given, the grid voxels whose centres lie farther than ``max_depth_m`` behind ``front_x``
+    along +x are marked observed-empty too: no object is deeper than that (the benchmark's boxes and cylinders
+    are at most 11 x 11 cm, footprint diagonal under 16 cm). Used only for the held slot at grasp time."""
+    if bool(belief.moved[slot]):
+        return belief
+    m, ws = belief.models, belief.config.workspace
+    T = np.asarray(m.T_world_grid[slot], np.float64)
+    c = m.grid.centres_np() @ T[:3, :3].T + T[:3, 3]
+    lo = np.asarray(ws.origin_m) - 0.5 * m.grid.voxel_m
+    hi = np.asarray(ws.high_m) + 0.5 * m.grid.voxel_m
+    outside = ~np.all((c >= lo) & (c <= hi), axis=-1)
+    if front_x is not None and max_depth_m is not None:
+        outside |= c[..., 0] > float(front_x) + float(max_depth_m)
+    outside = jnp.asarray(outside)
+    tsdf = m.tsdf.at[slot].set(jnp.where(outside, 1.0, m.tsdf[slot]))
+    weight = m.weight.at[slot].set(jnp.where(outside, jnp.maximum(m.weight[slot], 1.0), m.weight[slot]))
+    return dataclasses.replace(belief, models=dataclasses.replace(m, tsdf=tsdf, weight=weight))
+
+
+def unseen_count(belief: Belief, slot: int) -> int:
+    """Never-observed voxels of the slot's conservative volume (cut to the shelf while unmoved)."""
+    cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
+    return int(np.count_nonzero(cons & (np.asarray(belief.models.weight[slot]) == 0)))
+
+
+def set_grid_pose(belief: Belief, slot: int, T_world_grid: np.ndarray) -> Belief:
+    m = belief.models
+    T = m.T_world_grid.at[slot].set(jnp.asarray(T_world_grid, jnp.float32))
+    return dataclasses.replace(belief, models=dataclasses.replace(m, T_world_grid=T))
+
+
+def refusal(belief: Belief, slot: int) -> str:
+    """Why ``slot`` may not be touched now (invariant 1), or ""."""
+    n = belief.config.n_max
+    if not 0 <= slot < n:
+        return f"object {slot} is not a slot (n_max = {n})"
+    code = int(np.asarray(order.status_codes(belief.status))[slot])
+    names = {order.HIDDEN: "hidden", order.PARTIAL: "partially revealed", order.RECONSTRUCTED: "reconstructed"}
+    if code != order.REVEALED:
+        return f"object {slot} is {names.get(code, code)}, not fully revealed"
+    if not bool(np.asarray(order.extractable(belief.status, belief.in_front, belief.flags))[slot]):
+        return f"object {slot} is not extractable now (an object or an uncertainty is in front of it)"
+    return ""
+
+
+from jaxrecon.planning.sensing import blockers, rearrange, reconstruct, sweep_and_cone  # noqa: E402
+
+__all__ = ["Planner", "PrimitiveResult", "reconstruct", "rearrange", "sweep_and_cone", "blockers"]
