@@ -104,9 +104,12 @@ def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig) -> tuple[np.ndar
     return None, reason, 0
 
 
-def _walk(ctx: Planner, q: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: float = 0.005) -> np.ndarray | None:
+def _walk(
+    ctx: Planner, q: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: float = 0.005, path: list | None = None
+) -> np.ndarray | None:
     """Kinematics only (no collision check): the end configuration of a straight tcp line T0 -> T1 (fixed
-    rotation) walked by seeded IK as ``cartesian_path`` does (5 degree jump limit), or None where it breaks.
+    rotation) walked by seeded IK as ``cartesian_path`` does (5 degree jump limit), or None where it breaks;
+    the walked configurations are appended to ``path`` if given.
     Used only to choose the IK family; every executed line is planned and checked by ``cartesian_path``."""
     n = max(1, int(np.ceil(np.linalg.norm(T1[:3, 3] - T0[:3, 3]) / step_m)))
     for k in range(1, n + 1):
@@ -116,30 +119,38 @@ def _walk(ctx: Planner, q: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: f
         if not r.ok[0] or np.max(np.abs(r.q[0] - q)) > np.radians(5.0):
             return None
         q = r.q[0]
+        if path is not None:
+            path.append(q)
     return q
 
 
 def _pregrasp_family(ctx: Planner, T_pre, T_touch, T_lift, T_out, n_seeds: int = 160) -> np.ndarray | None:
     """A pre-grasp configuration, free under the checker as configured, from which the straight chain
-    pre -> touch -> lift -> out is kinematically continuous: solve the lifted pose from random seeds, keep the
-    solutions whose extraction walk reaches ``T_out``, walk them back to the pre-grasp; nearest to home wins."""
+    pre -> touch -> lift -> out is kinematically continuous and whose extraction walk keeps the robot clear of
+    the shelf and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the
+    lifted pose from random seeds, keep the solutions whose extraction walk reaches ``T_out``, walk them back
+    to the pre-grasp; nearest to home wins."""
     kin = ctx.kin
     seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
     with ctx.timed("ik"):
         ik = kin.ik(np.repeat(T_lift[None], n_seeds, 0), q_seed=seeds, restarts=0, max_iterations=200)
-        cands = []
+        cands, outs = [], []
         for q in ik.q[ik.ok]:
-            if _walk(ctx, q, T_lift, T_out) is None:
+            out = [q]
+            if _walk(ctx, q, T_lift, T_out, path=out) is None:
                 continue
             qt = _walk(ctx, q, T_lift, T_touch)
             qp = None if qt is None else _walk(ctx, qt, T_touch, T_pre)
             if qp is not None:
                 cands.append(qp)
+                outs.append(np.array(out))
     if not cands:
         return None
     cands = np.array(cands)
     with ctx.timed("motion_planning"):
         free = np.asarray(ctx.checker.check(cands).free)
+        for k in np.flatnonzero(free):
+            free[k] = not np.any(ctx.checker.check(outs[k]).shelf_or_self)
     if not free.any():
         return None
     cands = cands[free]
