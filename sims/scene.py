@@ -45,7 +45,7 @@ class RobotPlacement:
       base_yaw: radians about +z.
     """
 
-    base_position: tuple[float, float, float] = (-0.55, 0.0, -0.55)
+    base_position: tuple[float, float, float] = (-0.65, 0.0, -0.55)
     base_yaw: float = 0.0
 
     def T_world_base(self) -> np.ndarray:

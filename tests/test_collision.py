@@ -25,10 +25,17 @@ BOX1 = ObjectSpec("box", (0.15, 0.15, 0.061), 0.0, size=(0.06, 0.06, 0.12))
 FRONT0_X = 0.125
 
 
-def ik(world: World, pos, q0=None, rot=None, free=True, axis=INTO_SHELF, restarts=30):
+def ik(world: World, pos, q0=None, rot=None, free=True, axis=INTO_SHELF, restarts=30, accept=None):
     seeds = np.atleast_2d(world.q if q0 is None else q0)
     return solve_tool_ik(
-        world.model, np.asarray(pos, float), axis, q0=seeds, restarts=restarts, target_rot=rot, collision_free=free
+        world.model,
+        np.asarray(pos, float),
+        axis,
+        q0=seeds,
+        restarts=restarts,
+        target_rot=rot,
+        collision_free=free,
+        accept=accept,
     )
 
 
@@ -101,8 +108,11 @@ def test_home_free_shelf_and_object_hits_and_the_suction_exemption(boxes):
     r = checker.check(q_in[None])
     assert r.belief[0] and not r.free[0]
     # Touching box 0's front face: refused, unless box 0 is the target; deep inside it always refused.
-    q_touch = ik(world, [FRONT0_X - 0.0005, 0.0, 0.046])
-    q_before = ik(world, [FRONT0_X - 0.08, 0.0, 0.046])
+    # 8 cm before the face, an arm posture the belief checker finds free (not every IK solution is: some
+    # put the elbow into the shelf); the touching pose continues from it, as an approach would.
+    q_before = ik(world, [FRONT0_X - 0.08, 0.0, 0.046], accept=lambda q: bool(checker.check(q[None]).free[0]))
+    assert q_before is not None
+    q_touch = ik(world, [FRONT0_X - 0.0005, 0.0, 0.046], q0=q_before)
     assert checker.check(q_before[None]).free[0]
     assert checker.check(q_touch[None]).belief[0]
     checker.update(belief, ignore_slot=0)

@@ -44,15 +44,25 @@ def scene(paper):
     checker = BeliefCollisionChecker(world.robot, world.shelf).update(belief)
     kin = RobotKinematics(world.robot)
     planner = MotionPlanner(world.robot, checker, kin)
-    # A revealed object whose pre-grasp (tcp 5 cm in front of its face) has a free IK solution.
+    # A revealed object whose pre-grasp (tcp 5 cm in front of its face) has a free IK solution. The
+    # solver returns one solution per call (the nearest to the seed); several random restart sets give
+    # several solutions, of which the checker-free one nearest to q_home is taken.
+    q_home = world.robot.q_home
     for slot in np.flatnonzero(np.asarray(belief.status.revealed)):
         front, face = front_target(belief, int(slot))
-        ik = kin.ik(pose(face - [0.05, 0, 0])[None], q_seed=world.robot.q_home)
-        if ik.ok[0] and checker.check(ik.q).free[0]:
+        if not np.all(np.isfinite(face)):  # no optimistic voxels near the conservative front
+            continue
+        free = []
+        for rng_seed in range(8):
+            ik = kin.ik(pose(face - [0.05, 0, 0])[None], q_seed=q_home, restarts=20, rng_seed=rng_seed)
+            if ik.ok[0] and checker.check(ik.q).free[0]:
+                free.append(ik.q[0])
+        if free:
+            q_pre = min(free, key=lambda q: float(np.linalg.norm(q - q_home)))
             break
     else:
         pytest.fail("no revealed object with a free pre-grasp configuration")
-    yield world, belief, checker, kin, planner, int(slot), face, ik.q[0]
+    yield world, belief, checker, kin, planner, int(slot), face, q_pre
     world.close()
 
 

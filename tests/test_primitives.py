@@ -1,7 +1,5 @@
 """Primitives in the sims World on a 3-box scene: refuse a partly hidden target; rearrange's blockers and its
-refusal for an unreconstructed blocker; and reconstruct(0) is safe whatever it returns (zero ground-truth
-collisions, nothing left held, the object where it stood). Reconstructing end to end is still in progress: with
-this robot placement the front box's extraction is not yet reachable, and reconstruct stops before moving."""
+refusal for an unreconstructed blocker; and reconstruct(0) end to end with zero ground-truth collisions."""
 
 from __future__ import annotations
 
@@ -56,18 +54,39 @@ def test_rearrange_of_an_unblocked_object_is_ok_without_motion(scene):
     assert world.audit.motions == n
 
 
-def test_reconstruct_is_safe_whatever_it_returns(scene):
-    """Runs last (the scene is shared): success or failure, the world records no collision, the robot holds
-    nothing, and the object stands where it stood; success also means RECONSTRUCTED."""
+def test_unseen_surface_counts_unseen_voxels_next_to_observed_empty_space(scene):
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning.primitives import unseen_surface_count
+
+    _, ctx = scene
+    belief = ctx.belief
+    cons = np.asarray(volumes.conservative_in_shelf(belief))[0]
+    weight, tsdf = np.asarray(belief.models.weight[0]), np.asarray(belief.models.tsdf[0])
+    unseen = cons & (weight == 0)
+    empty = np.pad((weight > 0) & (tsdf > 0), 1, constant_values=True)
+    near = np.zeros_like(empty)
+    for axis in range(3):
+        for shift in (-1, 1):
+            near |= np.roll(empty, shift, axis=axis)
+    want = int(np.count_nonzero(unseen & near[1:-1, 1:-1, 1:-1]))
+    assert unseen_surface_count(belief, 0) == want
+    assert 0 < want < np.count_nonzero(unseen)  # after one view, the box's unseen inside is not surface
+
+
+def test_reconstruct_the_front_object_end_to_end(scene):
+    """Runs last (the scene is shared): grasp, lift, extract, sense at info-gain-chosen poses, put back,
+    retreat, with zero ground-truth collisions; the object stands where it stood and is RECONSTRUCTED."""
     world, ctx = scene
     start = world.truth.object_poses()[0].copy()
     assert codes(ctx)[0] == order.REVEALED
     result = reconstruct(ctx, 0)
-    assert result.status in ("ok", "failed") and (result.status == "ok" or result.reason)
     assert world.audit.collisions == []
     assert world.held is None
+    assert result.status == "ok", result.reason
     now = world.truth.object_poses()[0]
     np.testing.assert_allclose(now[:3, 3], start[:3, 3], atol=3e-3)
     np.testing.assert_allclose(now[:3, :3], start[:3, :3], atol=1e-2)
-    if result.status == "ok":
-        assert codes(ctx)[0] == order.RECONSTRUCTED
+    assert codes(ctx)[0] == order.RECONSTRUCTED
+    unseen = result.details["unseen"]
+    assert len(unseen) >= 2 and unseen[-1] <= result.details["target"] < unseen[0]
+    assert set(result.timings_s) >= {"perception", "motion_planning", "ik", "pose_generation", "info_gain", "execution"}

@@ -290,10 +290,23 @@ def mark_outside_empty(
     return dataclasses.replace(belief, models=dataclasses.replace(m, tsdf=tsdf, weight=weight))
 
 
-def unseen_count(belief: Belief, slot: int) -> int:
-    """Never-observed voxels of the slot's conservative volume (cut to the shelf while unmoved)."""
+def unseen_surface_count(belief: Belief, slot: int) -> int:
+    """Never-observed voxels of the slot's conservative volume that a camera could still reveal: those
+    6-adjacent to a voxel observed empty (``weight > 0``, ``tsdf > 0``) or to the grid's border. Unseen
+    voxels enclosed by observed surface are the solid's inside, which no view can observe (the TSDF is
+    truncated at one voxel behind the surface); they stay in the conservative volume."""
     cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
-    return int(np.count_nonzero(cons & (np.asarray(belief.models.weight[slot]) == 0)))
+    weight = np.asarray(belief.models.weight[slot])
+    unseen = cons & (weight == 0)
+    empty = np.pad((weight > 0) & (np.asarray(belief.models.tsdf[slot]) > 0), 1, constant_values=True)
+    n = unseen.shape
+    touches = np.zeros(n, bool)
+    for axis in range(3):
+        for step in (0, 2):
+            touches |= np.take(empty, np.arange(step, step + n[axis]), axis=axis)[
+                tuple(slice(1, 1 + n[a]) if a != axis else slice(None) for a in range(3))
+            ]
+    return int(np.count_nonzero(unseen & touches))
 
 
 def set_grid_pose(belief: Belief, slot: int, T_world_grid: np.ndarray) -> Belief:

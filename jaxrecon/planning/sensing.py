@@ -24,7 +24,7 @@ from jaxrecon.planning.primitives import (
     set_grid_pose,
     slot_points,
     tcp_pose,
-    unseen_count,
+    unseen_surface_count,
     workspace_cons,
 )
 
@@ -41,7 +41,10 @@ class ReconstructConfig:
     )
     candidates: int = 256
     max_waypoints: int = 4
-    unseen_fraction: float = 0.1
+    #: Sensing stops when the unseen surface (primitives.unseen_surface_count) is at most this fraction of
+    #: what it was after the extraction, or at most ``unseen_voxels``. Not 0: the face under the cup and
+    #: the tool's shadow stay unseen while the object is held.
+    unseen_fraction: float = 0.25
     unseen_voxels: int = 40
     tries_per_waypoint: int = 3
     sensing_centre: tuple = SENSING_CENTRE
@@ -270,7 +273,7 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
         return fail(why)
     q_out = extract[-1]
     ctx.sense()
-    unseen0 = unseen_count(ctx.belief, i)
+    unseen0 = unseen_surface_count(ctx.belief, i)
     target = max(cfg.unseen_voxels, int(cfg.unseen_fraction * unseen0))
     history, gains = [unseen0], []
     for _ in range(cfg.max_waypoints):
@@ -285,7 +288,7 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
             return _done(ctx, "failed", why + " (object still held)", t0, unseen=history, still_held=True)
         ctx.sense()
         gains.append(gain)
-        history.append(unseen_count(ctx.belief, i))
+        history.append(unseen_surface_count(ctx.belief, i))
     # Back to the post-extraction pose, then along the extraction and the lift reversed (re-checked), detach.
     ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
     if np.max(np.abs(ctx.q() - q_out)) > 1e-9:
