@@ -3,7 +3,8 @@ and IK validation of a batch of shelf targets, beside the paper's reported per-c
 
 Queries: on a few instances, after one perceive, for every revealed object whose pre-grasp pose (tcp
 5 cm in front of its conservative front face, tool horizontal into the shelf) has a free IK solution,
-``MotionPlanner.plan(q_home, q_pregrasp)`` with several seeds. IK: 100 tcp poses on the shelf's front
+``MotionPlanner.plan(q_home, q_pregrasp)`` with several seeds (the pre-grasp: of the free IK solutions
+from 8 seed sets, the one nearest home). IK: 100 tcp poses on the shelf's front
 region, batched ``RobotKinematics.ik`` plus one batched collision check of the solutions.
 """
 
@@ -67,9 +68,13 @@ def bench_planning(instances_path: Path, repeats: int = 20) -> dict:
             q_home = world.robot.q_home
             goals = []
             for _, P in pregrasp_targets(belief):
-                ik = kin.ik(P[None], q_seed=q_home)
-                if ik.ok[0] and checker.check(ik.q).free[0]:
-                    goals.append(ik.q[0])
+                # Several seed sets: of the free solutions, the one nearest home (as tests/test_motion.py does).
+                sols = [kin.ik(P[None], q_seed=q_home, restarts=20, rng_seed=k) for k in range(8)]
+                qs = np.array([r.q[0] for r in sols if r.ok[0]])
+                if len(qs):
+                    qs = qs[checker.check(qs).free]
+                if len(qs):
+                    goals.append(qs[np.argmin(np.abs(qs - q_home).max(axis=1))])
             if goals:
                 planner.plan(q_home, goals[0], seed=10_000)  # warm up the check kernels' batch sizes
             for q_goal in goals:
