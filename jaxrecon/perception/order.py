@@ -262,9 +262,10 @@ def frame_cues(depth_m, seg, n_max: int, depth_eps_m: float = DEPTH_EPS_M, suppo
 def _support(depth, seg, K, T_cam_world, floor_z_m: float, tol_m: float) -> jax.Array:
     H, W = depth.shape
     v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
-    p_cam = jnp.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], axis=-1)
+    x, y = (u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth
     R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
-    z_world = ((p_cam - t) @ R)[..., 2]  # R^T (p_cam - t), third component
+    # World height of each pixel: the third component of R^T (p_cam - t), one dot product per pixel.
+    z_world = (x - t[0]) * R[0, 2] + (y - t[1]) * R[1, 2] + (depth - t[2]) * R[2, 2]
     camera_above = (-(R.T @ t))[2] > floor_z_m + tol_m
     return (seg == SEG_SHELF) & (depth > 0) & (z_world <= floor_z_m + tol_m) & camera_above
 

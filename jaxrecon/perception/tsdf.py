@@ -173,6 +173,15 @@ def _shift_axis(a: jax.Array, shift: jax.Array, axis: int, fill: float) -> jax.A
     return jnp.where(ok, jnp.take(a, jnp.clip(idx, 0, n - 1), axis=axis), fill)
 
 
+def shift_slot(tsdf: jax.Array, weight: jax.Array, shift: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One slot's (X, Y, Z) grids moved by ``shift`` (3,) whole voxels: voxel i takes what voxel i + shift
+    held; voxels shifted in from outside are unobserved (tsdf 1, weight 0)."""
+    for axis in range(3):
+        tsdf = _shift_axis(tsdf, shift[axis], axis, 1.0)
+        weight = _shift_axis(weight, shift[axis], axis, 0.0)
+    return tsdf, weight
+
+
 def recentre(models: ObjectModels, slot, shift_voxels) -> ObjectModels:
     """Shift ``slot``'s grid by whole voxels, keeping world-space content where it is.
 
@@ -190,10 +199,7 @@ def recentre(models: ObjectModels, slot, shift_voxels) -> ObjectModels:
 
 @jax.jit
 def _recentre(models: ObjectModels, slot: jax.Array, shift: jax.Array) -> ObjectModels:
-    tsdf, weight = models.tsdf[slot], models.weight[slot]
-    for axis in range(3):
-        tsdf = _shift_axis(tsdf, shift[axis], axis, 1.0)
-        weight = _shift_axis(weight, shift[axis], axis, 0.0)
+    tsdf, weight = shift_slot(models.tsdf[slot], models.weight[slot], shift)
     T = models.T_world_grid[slot]
     offset = shift.astype(jnp.float32) * models.grid.voxel_m
     T = T.at[:3, 3].add(T[:3, :3] @ offset)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrecon.camera import Camera, check_images
-from jaxrecon.env import SEG_SHELF, Observation, ShapeError
+from jaxrecon.env import Observation, ShapeError
 from jaxrecon.perception import occlusion, order, tsdf
 from jaxrecon.perception.belief import Belief, PerceptionConfig
 
@@ -35,18 +35,6 @@ def backproject(depth_m: jax.Array, camera: Camera) -> jax.Array:
 #: scatter); the bounds may then fall short by up to (stride - 1) pixels, about 7 mm at the shelf,
 #: which the grid margins (PerceptionConfig.front_margin_m, side_margin_m) cover.
 BOUNDS_STRIDE = 2
-
-
-def support_mask(depth_m: jax.Array, seg: jax.Array, camera: Camera, floor_z_m: float) -> jax.Array:
-    """(H, W) bool shelf pixels on the floor's top (see :func:`jaxrecon.perception.order.support_mask`),
-    computed from the world height of each pixel alone (one dot product per pixel)."""
-    H, W = depth_m.shape
-    v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
-    K, R, t = camera.K, camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3]
-    x, y = (u - K[0, 2]) / K[0, 0] * depth_m, (v - K[1, 2]) / K[1, 1] * depth_m
-    z_world = (x - t[0]) * R[0, 2] + (y - t[1]) * R[1, 2] + (depth_m - t[2]) * R[2, 2]
-    camera_above = (-(R.T @ t))[2] > floor_z_m + order.SUPPORT_TOL_M
-    return (seg == SEG_SHELF) & (depth_m > 0) & (z_world <= floor_z_m + order.SUPPORT_TOL_M) & camera_above
 
 
 def visible_bounds(
@@ -92,13 +80,6 @@ def _grow_shift(lo: jax.Array, hi: jax.Array, centre: jax.Array, config: Percept
     return jnp.where(fits & jnp.isfinite(shift), shift, 0.0).astype(jnp.int32)
 
 
-def _shift_slot(tsdf_s, weight_s, shift):
-    for axis in range(3):
-        tsdf_s = tsdf._shift_axis(tsdf_s, shift[axis], axis, 1.0)
-        weight_s = tsdf._shift_axis(weight_s, shift[axis], axis, 0.0)
-    return tsdf_s, weight_s
-
-
 def _activate_new(models: tsdf.ObjectModels, counts, lo, hi, config: PerceptionConfig) -> tsdf.ObjectModels:
     """Give every newly seen object a slot: its grid placed around its visible points, unobserved."""
     n = config.n_max
@@ -137,7 +118,7 @@ def slot_layout(belief: Belief, camera: Camera, depth_m, seg) -> tuple[jax.Array
 @jax.jit
 def recentre_all(models: tsdf.ObjectModels, shift) -> tsdf.ObjectModels:
     """Shift every slot's axis-aligned grid by ``shift`` (n_max, 3) whole voxels, keeping world-space content."""
-    tsdf_v, weight = jax.vmap(_shift_slot)(models.tsdf, models.weight, shift)
+    tsdf_v, weight = jax.vmap(tsdf.shift_slot)(models.tsdf, models.weight, shift)
     T = models.T_world_grid.at[:, :3, 3].add(shift.astype(jnp.float32) * models.grid.voxel_m)
     return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T)
 
@@ -165,7 +146,9 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
 
     occluded_now, occluder = occlusion._occlusion_now(cfg.workspace, camera, depth_m, seg, cfg.free_margin_m)
     net = belief.net_occluded & occluded_now
-    support = support_mask(depth_m, seg, camera, cfg.floor_z_m)
+    support = order._support(
+        depth_m, seg, camera.K, camera.T_cam_world, floor_z_m=cfg.floor_z_m, tol_m=order.SUPPORT_TOL_M
+    )
     in_front, flags, counts = order._cues(depth_m, seg, support, n_max=cfg.n_max, depth_eps_m=cfg.depth_eps_m)
     status = order._update(belief.status, in_front, flags, counts)
     models = _activate_new(models, counts, lo, hi, cfg)
