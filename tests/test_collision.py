@@ -4,8 +4,10 @@ suction approach exemption, a held object, and conservativeness against ground-t
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -215,3 +217,27 @@ def test_accepted_configurations_are_free_in_ground_truth(paper):
             counts[name] = len(accepted)
         print(f"accepted: {counts} of 300 each; us/config: B=1 {timings[1]:.0f}, B=256 {timings[256]:.1f}")
     assert counts["near"] > 60 and counts["random"] > 30
+
+
+def test_check_compiles_once_per_batch_size(boxes, caplog):
+    world = boxes
+    belief = first_belief(world)
+    qs = np.random.default_rng(4).uniform(world.q_low, world.q_high, (600, 7))
+    checker = BeliefCollisionChecker(world.robot, world.shelf)
+    held = [int(s) for s in np.flatnonzero(np.asarray(belief.status.revealed))]
+    assert len(held) == 2
+
+    def use(sizes, slot):
+        for kw in ({}, dict(ignore_slot=slot), dict(held_slot=slot, T_tcp_grid=np.eye(4))):
+            checker.update(belief, **kw)
+            for B in sizes:
+                checker.check(qs[:B])
+            checker.is_free_fast(qs[0])
+
+    use([1, 5, 17, 65, 300], held[0])  # every padded batch size, one held object
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        jax.jit(lambda x: x + 1)(np.float32(1))  # a new function: compiles (the log works)
+        n_fresh = sum("Compiling" in r.getMessage() for r in caplog.records)
+        use([2, 3, 9, 40, 200, 600], held[1])  # other batch sizes, another held object (other voxel count)
+    compiles = [r.getMessage()[:80] for r in caplog.records if "Compiling" in r.getMessage()]
+    assert n_fresh >= 1 and len(compiles) == n_fresh, compiles

@@ -1,12 +1,16 @@
 """The single-configuration numpy path of the belief checker (``is_free_fast``) against the batched
-``check``: it never calls free what ``check`` calls colliding, and agrees on nearly all configurations."""
+``check``: it never calls free what ``check`` calls colliding, and agrees on nearly all configurations,
+with and without a held object."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.update import perceive
+from jaxrecon.planning import collision_np, distance
 from jaxrecon.planning.collision import BeliefCollisionChecker
 from jaxrecon.planning.kinematics import RobotKinematics
 from sims.world import World
@@ -33,3 +37,110 @@ def test_fast_path_agrees_with_check(paper):
             fast = np.array([checker.is_free_fast(q) for q in qs])
             assert not np.any(fast & ~ref), np.flatnonzero(fast & ~ref)
             assert np.mean(fast == ref) > 0.99 and ref.sum() > 100 and (~ref).sum() > 100
+
+
+def _held_pose(cons_local: np.ndarray, ahead_m: float) -> np.ndarray:
+    """(4, 4) T_tcp_grid putting the conservative voxels (M, 3, grid frame) centred on the tool axis, their
+    nearest face ``ahead_m`` in front of the tcp (negative: behind it, around the tool)."""
+    T = np.eye(4)
+    lo, hi = cons_local.min(0), cons_local.max(0)
+    T[:3, 3] = -np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]]) + [0.0, 0.0, ahead_m]
+    return T
+
+
+def test_fast_path_with_a_held_object_agrees_with_check(paper):
+    rng = np.random.default_rng(1)
+    with World(paper.get("8-1-1"), paper.shelf, paper.camera) as world:
+        belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
+        kin = RobotKinematics(world.robot)
+        cons = np.asarray(volumes.conservative_in_shelf(belief))
+        revealed = np.flatnonzero(np.asarray(belief.status.revealed))
+        slot = int(revealed[np.argmin(cons[revealed].sum(axis=(1, 2, 3)))])  # the smallest held volume
+        local = belief.models.grid.centres_np()[cons[slot]]
+        T = np.tile(np.eye(4), (250, 1, 1))
+        T[:, :3, :3] = R_INTO_SHELF
+        T[:, :3, 3] = rng.uniform([-0.25, -0.38, 0.01], [0.2, 0.38, 0.28], (250, 3))
+        ik = kin.ik(T, q_seed=world.robot.q_home, restarts=2)
+        qs = np.vstack([rng.uniform(world.q_low, world.q_high, (250, 7)), ik.q[ik.ok]])
+        checker = BeliefCollisionChecker(world.robot, world.shelf)
+        checker.update(belief, held_slot=slot, T_tcp_grid=_held_pose(local, 0.005))
+        ref = checker.check(qs)
+        fast = np.array([checker.is_free_fast(q) for q in qs])
+        assert not np.any(fast & ~ref.free), np.flatnonzero(fast & ~ref.free)
+        assert np.mean(fast == ref.free) > 0.99
+        held_only = ref.held & ~ref.belief & ~ref.shelf_or_self  # decided by the held part alone
+        assert ref.free.sum() > 50 and held_only.sum() > 20, (ref.free.sum(), held_only.sum())
+        assert not np.any(fast[held_only])
+        # Voxels around the tool behind the tcp (outside the cup zone): every configuration collides.
+        checker.update(belief, held_slot=slot, T_tcp_grid=_held_pose(local, -0.09))
+        few = qs[:20]
+        assert checker.check(few).held.all()
+        assert not any(checker.is_free_fast(q) for q in few)
+
+
+def test_numpy_lower_bound_matches_jax():
+    rng = np.random.default_rng(2)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (9, 11, 7))
+    field = distance.build(rng.random(grid.shape) < 0.03, grid, pad=3, cap_m=0.2)
+    pts = rng.uniform(-0.05, 0.15, (2000, 3)).astype(np.float32)
+    ref = np.asarray(distance.lower_bound(field, pts))
+    got = collision_np.NpField.of(field).lower_bound(pts.astype(np.float64))
+    near = collision_np.NpField.of(field).lower_bound(pts.astype(np.float64), nearest=True)
+    finite = np.isfinite(ref)
+    assert finite.sum() > 500 and (~finite).sum() > 100
+    assert np.all(np.isfinite(got[finite]))  # never +inf where check is finite
+    np.testing.assert_allclose(got[finite], ref[finite], atol=1e-6)
+    assert np.all(near[finite] <= got[finite] + 1e-12)
+
+
+def test_held_blocks_never_skip_a_voxel_near_the_field():
+    # The held part's block shortcut against the exact per-voxel bound, on a synthetic field and random poses.
+    rng = np.random.default_rng(3)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (24, 24, 24))
+    field = collision_np.NpField.of(distance.build(rng.random(grid.shape) < 0.004, grid, pad=4, cap_m=0.12))
+    cube = np.stack(np.meshgrid(*[np.arange(7) * 0.01] * 3, indexing="ij"), -1).reshape(-1, 3)
+    clear = 0.5 * np.sqrt(3) * 0.01 + 0.005
+    none = np.zeros((0,))
+    held = collision_np.HeldObject(
+        cube, clear, field, np.zeros((0, 2, 3)), none, none.astype(bool), np.zeros((2, 0, 3)), 0.12
+    )
+    assert len(held.centres) > 1
+    got, want = [], []
+    for _ in range(400):
+        T = np.eye(4)
+        T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        T[:3, 3] = rng.uniform(-0.1, 0.3, 3)
+        p = cube @ T[:3, :3].T + T[:3, 3]
+        want.append(bool(np.any(field.lower_bound(p) - collision_np.FAST_SLACK_M < clear)))
+        got.append(held.hits(T, np.zeros((0, 3)), np.zeros((0, 3))))
+    got, want = np.array(got), np.array(want)
+    assert want.sum() > 50 and (~want).sum() > 50
+    np.testing.assert_array_equal(got, want)  # the stages are exact: the shortcut only skips far blocks
+
+
+def test_robot_samples_match_the_exact_bound_per_field():
+    # Two capsule axes sampled every 5 mm, one set against each of two fields: the staged test against the
+    # exact 8-centre bound of every sample.
+    rng = np.random.default_rng(5)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (24, 24, 24))
+    fields = [
+        collision_np.NpField.of(distance.build(rng.random(grid.shape) < 0.004, grid, pad=4, cap_m=0.12))
+        for _ in range(2)
+    ]
+    z = np.linspace(-0.06, 0.06, 25)
+    samples = [(z, np.zeros(25, int), np.full(25, 0.02)), (z[:9], np.ones(9, int), np.full(9, 0.015))]
+    robot = collision_np.RobotSamples(tuple(fields), np.array([1, 2]), 3, samples)
+    got, want = [], []
+    for _ in range(500):
+        xpos = rng.uniform(-0.08, 0.32, (3, 3))
+        xmat = np.stack([np.linalg.qr(rng.normal(size=(3, 3)))[0].reshape(-1) for _ in range(3)])
+        hit = False
+        for field, (zs, geom, clear) in zip(fields, samples):
+            g = np.array([1, 2])[geom]
+            p = xpos[g] + xmat[g][:, 2::3] * zs[:, None]
+            hit |= bool(np.any(field.lower_bound(p) - collision_np.FAST_SLACK_M < clear))
+        want.append(hit)
+        got.append(robot.hits(xpos, xmat))
+    got, want = np.array(got), np.array(want)
+    assert want.sum() > 50 and (~want).sum() > 50
+    np.testing.assert_array_equal(got, want)

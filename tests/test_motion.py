@@ -140,3 +140,22 @@ def test_impossible_queries_fail_with_a_status(scene):
         checker.update(belief)
     with pytest.raises(ValueError, match="q_start"):
         planner.plan(np.zeros(6), q_home)
+
+
+def test_densify_keeps_the_waypoints_and_the_step_bounds(scene):
+    world, _, checker, kin, planner, _, _, q_pre = scene
+    q_home = world.robot.q_home
+    swing = q_pre + np.array([1.0, 0, 0, 0, 0, 0, 0])  # the base yaw with the arm reaching out: the tcp moves fast
+    path = np.array([q_home, q_pre, swing, swing, q_home])  # a repeated waypoint: a zero-length segment
+    dense = planner.densify(path)
+    assert_dense(kin, dense)  # by the planner's FK; densify steps by MuJoCo's (the checker's model):
+    np.testing.assert_allclose(checker.tcp_positions(dense), kin.fk(dense)[:, :3, 3], rtol=0, atol=1e-6)
+    rows = [np.flatnonzero(np.all(dense == q, axis=1)).tolist() for q in path]  # every waypoint, exactly
+    assert rows[0] == rows[4] == [0, len(dense) - 1] and 0 < rows[1][0] < rows[2][0]
+    assert rows[2] == rows[3] == [rows[2][0], rows[2][0] + 1]  # the zero-length segment: one repeated row
+    # The tcp bound, not only the joint bound, sets the count on some segment (FK refined it).
+    joint_only = sum(max(1, int(np.ceil(np.max(np.abs(b - a)) / MAX_JOINT_STEP_RAD))) for a, b in zip(path, path[1:]))
+    assert len(dense) - 1 > joint_only
+    np.testing.assert_array_equal(planner.densify(path[:1]), path[:1])
+    with pytest.raises(ValueError, match="path"):
+        planner.densify(np.zeros((3, 6)))

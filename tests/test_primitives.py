@@ -3,11 +3,14 @@ refusal for an unreconstructed blocker; and reconstruct(0) end to end with zero 
 
 from __future__ import annotations
 
+import dataclasses
+
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxrecon.perception import order
-from jaxrecon.planning.primitives import Planner, rearrange, reconstruct
+from jaxrecon.planning.primitives import Planner, ReconstructConfig, rearrange, reconstruct
 from sims.instances import Instance, ObjectSpec
 from sims.world import World
 
@@ -71,6 +74,39 @@ def test_unseen_surface_counts_unseen_voxels_next_to_observed_empty_space(scene)
     want = int(np.count_nonzero(unseen & near[1:-1, 1:-1, 1:-1]))
     assert unseen_surface_count(belief, 0) == want
     assert 0 < want < np.count_nonzero(unseen)  # after one view, the box's unseen inside is not surface
+
+
+def test_refuses_a_target_whose_extraction_sweep_meets_unrevealed_space(scene):
+    """The same belief with a small block of never-observed-free space put in front of object 0, at the height it
+    is pulled out: reconstruct refuses, naming it, and nothing moves."""
+    world, ctx = scene
+    b = ctx.belief
+    ws = b.config.workspace
+    c = ws.centres_np()
+    block = (c[..., 0] < 0.02) & (np.abs(c[..., 1]) < 0.015) & (np.abs(c[..., 2] - 0.06) < 0.015)
+    assert block.sum() > 0
+    edited = dataclasses.replace(b, net_occluded=b.net_occluded | jnp.asarray(block))
+    n = world.audit.motions
+    r = reconstruct(dataclasses.replace(ctx, belief=edited), 0)
+    assert r.status == "refused" and "never-observed-free" in r.reason, r.reason
+    assert world.audit.motions == n
+
+
+@pytest.mark.parametrize("phase", ["attach", "sensing"])
+def test_a_failure_after_the_attach_puts_the_object_back(scene, phase):
+    """An injected failure right after the attach, or after the first sensing move: the object is put back where
+    it stood (reversed lines, detach, retreat), with zero ground-truth collisions, and is not reconstructed."""
+    world, ctx = scene
+    start = world.truth.object_poses()[0].copy()
+    r = reconstruct(ctx, 0, ReconstructConfig(fail_after=phase))
+    assert world.audit.collisions == []
+    assert r.status == "failed" and "injected" in r.reason and "object put back" in r.reason, r.reason
+    assert world.held is None and ctx.held_slot is None and not r.details["still_held"]
+    now = world.truth.object_poses()[0]
+    np.testing.assert_allclose(now[:3, 3], start[:3, 3], atol=3e-3)
+    np.testing.assert_allclose(now[:3, :3], start[:3, :3], atol=1e-2)
+    np.testing.assert_allclose(world.observe().q, world.robot.q_home, atol=1e-6)  # home again, out of view
+    assert codes(ctx)[0] == order.REVEALED
 
 
 def test_reconstruct_the_front_object_end_to_end(scene):

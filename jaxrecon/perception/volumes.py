@@ -129,3 +129,26 @@ def remaining_occluded_m3(belief: Belief) -> float:
     """The workspace's remaining occluded volume, cubic metres."""
     n = int(jnp.count_nonzero(remaining_occluded(belief)))
     return n * belief.config.workspace.voxel_volume_m3
+
+
+def floor_cleared(net_occluded, min_height_m: float, voxel_m: float):
+    """(X, Y, Z) bool: ``net_occluded`` with its floor band cleared where the space above it was seen free.
+
+    ASSUMPTION (a planning prior, not an observation): every object stands on the floor with vertical sides
+    near it (upright boxes and cylinders) and is taller than ``min_height_m`` plus one voxel. Then an object in
+    a column's floor band (the voxels wholly below ``min_height_m``) also fills that column's voxel just above
+    the band, so where that voxel is not net-occluded the band holds no object. It removes the thin layer of
+    floor-level voxels that one view at a grazing angle never observes free. ``min_height_m`` 0 changes nothing.
+
+    Args:
+      net_occluded: (X, Y, Z) bool workspace mask, never observed free; z index 0 on the floor.
+      min_height_m: height of the band, metres (whole voxels, rounded down).
+      voxel_m: the workspace voxel edge, metres.
+    """
+    net = jnp.asarray(net_occluded)
+    k = int(math.floor(min_height_m / voxel_m + 1e-9))
+    if k <= 0 or k >= net.shape[2]:
+        return net
+    seen_above = ~net[:, :, k]
+    band = jnp.arange(net.shape[2]) < k
+    return net & ~(band[None, None, :] & seen_above[:, :, None])

@@ -31,6 +31,9 @@ Exemptions (all that is exempted, nothing else):
   The rest of the robot (every other sample) is checked against everything, the target included.
   With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check. Without
   either slot nothing is exempt.
+* ``held_exempt`` (a workspace mask, only with ``held_slot``): belief obstacles inside it are not obstacles
+  for the held object's voxels (the robot's capsules still meet them). The planner passes the held object's
+  conservative volume at rest while lifting and extracting it (see :mod:`jaxrecon.planning.primitives`).
 """
 
 from __future__ import annotations
@@ -47,7 +50,8 @@ import numpy as np
 from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
 from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
-from jaxrecon.planning import distance
+from jaxrecon.planning import collision_np, distance
+from jaxrecon.planning.collision_np import FAST_SLACK_M  # noqa: F401 (re-exported)
 
 #: Largest spacing of the samples along a robot capsule's axis, metres (half a 1 cm voxel).
 SAMPLE_SPACING_M = 0.005
@@ -105,8 +109,9 @@ def _belief_hits(full, zone, gpos, gaxis, samples):
     return hit
 
 
-def _held_hits(full, boxes, pts_tcp, valid, T_tcp, seg_a, seg_b, seg_r, clear):
-    """(B,) the held voxels (N, 3 in the tcp frame) meet a box, the obstacles or a robot segment.
+def _held_hits(full, boxes, pts_tcp, valid, T_tcp, gpos, gaxis, seg_z, seg_r, clear):
+    """(B,) the held voxels (N, 3 in the tcp frame) meet a box, the obstacles or a robot segment. gpos, gaxis
+    (B, G, 3): the geoms' centres and axes; seg_z (2, G): each segment's ends along its axis, metres.
     Per-coordinate arithmetic (XLA CPU is much slower on (..., 3) arrays)."""
     p = [
         T_tcp[:, k, 3][:, None] + sum(T_tcp[:, k, j][:, None] * pts_tcp[None, :, j] for j in range(3)) for k in range(3)
@@ -116,8 +121,8 @@ def _held_hits(full, boxes, pts_tcp, valid, T_tcp, seg_a, seg_b, seg_r, clear):
         gap2 = sum(jnp.maximum(jnp.maximum(lo[k] - p[k], p[k] - hi[k]), 0.0) ** 2 for k in range(3))
         hit = hit | (gap2 < clear**2)
     for g in range(seg_r.shape[0]):
-        a = [seg_a[:, g, k][:, None] for k in range(3)]
-        b = [seg_b[:, g, k][:, None] for k in range(3)]
+        a = [(gpos[:, g, k] + gaxis[:, g, k] * seg_z[0, g])[:, None] for k in range(3)]
+        b = [(gpos[:, g, k] + gaxis[:, g, k] * seg_z[1, g])[:, None] for k in range(3)]
         hit = hit | (_segment_distance(p, a, b) < seg_r[g] + clear)
     return jnp.any(valid[None] & hit, axis=1)
 
@@ -126,8 +131,26 @@ def _kernels(options: dict | None):
     return (jax.jit(_belief_hits, compiler_options=options), jax.jit(_held_hits, compiler_options=options))
 
 
+#: Batch sizes of the check kernels: powers of four from MIN_BATCH to MAX_BATCH (larger batches run in chunks
+#: of MAX_BATCH), so that each kernel compiles at most once per size (4 sizes).
+MIN_BATCH, MAX_BATCH = 4, 256
+#: The held object's voxels enter the held kernel in chunks of this many (one compilation per batch size).
+HELD_CHUNK = 256
+
+
 def _bucket(n: int) -> int:
-    return 1 << max(0, math.ceil(math.log2(max(n, 1))))
+    """The padded batch size of ``n`` (>= 1) configurations, at most MAX_BATCH."""
+    P = MIN_BATCH
+    while P < min(n, MAX_BATCH):
+        P *= 4
+    return P
+
+
+def _f32(x: np.ndarray, rows: int) -> jax.Array:
+    """``x`` padded with zero rows to ``rows`` rows, as a float32 device array. (The checker moves numpy arrays
+    with ``jax.device_put``: ``jnp.asarray`` compiles a staging computation per new shape.)"""
+    x = np.asarray(x, np.float32)
+    return jax.device_put(np.pad(x, [(0, rows - len(x))] + [(0, 0)] * (x.ndim - 1)))
 
 
 class BeliefCollisionChecker:
@@ -139,6 +162,8 @@ class BeliefCollisionChecker:
       cup_zone_m: length of the exempt cup zone back from the tcp along the tool, metres.
       touch_m: reach of the cup zone's exemption around the target slot's conservative volume, metres.
       compiler_options: XLA options of the check kernels (None: XLA's defaults).
+      floor_band_m: ASSUMPTION of :func:`volumes.floor_cleared` (0: none): never-observed-free voxels of the
+        floor band under space seen free are not obstacles.
     """
 
     def __init__(
@@ -149,19 +174,25 @@ class BeliefCollisionChecker:
         cup_zone_m: float = 0.04,
         touch_m: float = 0.02,
         compiler_options: dict | None = COMPILER_OPTIONS,
+        floor_band_m: float = 0.0,
     ):
+        if not floor_band_m >= 0:
+            raise ValueError(f"floor_band_m: must be >= 0, got {floor_band_m}")
         if not margin_m >= 0 or not cup_zone_m >= 0 or not touch_m >= 0:
             raise ValueError(f"margin_m, cup_zone_m, touch_m: must be >= 0, got {margin_m}, {cup_zone_m}, {touch_m}")
         self.robot, self.shelf = robot, shelf
+        self.floor_band_m = float(floor_band_m)
         self.margin_m, self.cup_zone_m, self.touch_m = float(margin_m), float(cup_zone_m), float(touch_m)
         self.model = m = _robot_model(robot, shelf)
         m.geom_margin[:] = self.margin_m  # contacts are generated (and reported) up to margin_m apart
         self.data = mujoco.MjData(m)
         jid = [m.joint(j).id for j in robot.joint_names]
         self._qadr = m.jnt_qposadr[jid]
+        contiguous = np.array_equal(self._qadr, np.arange(self._qadr[0], self._qadr[0] + len(jid)))
+        self._qpos = slice(int(self._qadr[0]), int(self._qadr[0]) + len(jid)) if contiguous else self._qadr
         self._tcp = m.site(TCP_SITE).id
         self._geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] != 0])
-        self._boxes = jnp.asarray(shelf.boxes, jnp.float32)
+        self._boxes = jax.device_put(np.asarray(shelf.boxes, np.float32))
         # Samples along each robot geom's local z axis (capsules and cylinders alike).
         z, geom, clear, zone, self._seg_r, self._seg_h = [], [], [], [], [], []
         cup, shaft = m.geom(CUP_GEOM).id, m.geom(SHAFT_GEOM).id
@@ -182,9 +213,9 @@ class BeliefCollisionChecker:
         zone = np.asarray(zone)
         self._samples = tuple(
             (
-                jnp.asarray(np.asarray(z)[sel], jnp.float32),
-                jnp.asarray(np.asarray(geom)[sel], jnp.int32),
-                jnp.asarray(np.asarray(clear)[sel], jnp.float32),
+                jax.device_put(np.asarray(z, np.float32)[sel]),
+                jax.device_put(np.asarray(geom, np.int32)[sel]),
+                jax.device_put(np.asarray(clear, np.float32)[sel]),
             )
             for sel in (~zone, zone)
         )
@@ -194,15 +225,45 @@ class BeliefCollisionChecker:
         zs, zin = np.asarray(z)[on_shaft], zone[on_shaft]
         self._shaft_span = (float(zs[~zin].min()), float(zs[~zin].max())) if (~zin).any() else (0.0, 0.0)
         self._max_clear = float(np.max(clear))
+        # Each segment's ends along its axis (2, G), the shaft's cup-zone part cut off (the held-object check).
+        seg_z = np.stack([-np.asarray(self._seg_h), np.asarray(self._seg_h)])
+        seg_z[:, self._shaft_k] = self._shaft_span
+        self._seg_z_np = seg_z
+        self._seg_z = jax.device_put(seg_z.astype(np.float32))
+        self._seg_r_j = jax.device_put(np.asarray(self._seg_r, np.float32))
+        self._boxes_np = np.asarray(shelf.boxes, np.float64).reshape(-1, 2, 3)
+        self._np_samples = tuple(tuple(np.asarray(a) for a in s) for s in self._samples)
+        # The segments rigid with the tcp (welded to its body) and their ends in the tcp frame (2, G, 3).
+        self._rigid = m.body_weldid[m.geom_bodyid[self._geoms]] == m.body_weldid[m.site_bodyid[self._tcp]]
+        mujoco.mj_kinematics(m, self.data)
+        R, t = self.data.site_xmat[self._tcp].reshape(3, 3), self.data.site_xpos[self._tcp]
+        ends = self.data.geom_xpos[self._geoms] + self.data.geom_xmat[self._geoms, 2::3] * seg_z[:, :, None]
+        self._seg_tcp = (ends - t) @ R
         self._full = self._zone_field = None
         self._belief_kernel, self._held_kernel = _kernels(compiler_options)
         self._held = None
-        self._np_fields = None
+        self._fast = None  # the numpy fast path (built on first use after each update)
 
     # ------------------------------------------------------------------ belief
 
-    def update(self, belief: Belief, ignore_slot: int | None = None, held_slot: int | None = None, T_tcp_grid=None):
-        """Rebuild the obstacle fields from a belief (once per belief). See the module docs."""
+    def update(
+        self,
+        belief: Belief,
+        ignore_slot: int | None = None,
+        held_slot: int | None = None,
+        T_tcp_grid=None,
+        held_exempt=None,
+    ):
+        """Rebuild the obstacle fields from a belief (once per belief). See the module docs.
+
+        Args:
+          belief: the belief.
+          ignore_slot: the target of an approach (cup-zone exemption).
+          held_slot, T_tcp_grid: the held slot and its grid pose in the tcp frame (4, 4), together or neither.
+          held_exempt: optional (X, Y, Z) bool workspace mask (only with ``held_slot``): belief obstacles inside
+            it are not obstacles for the held object (the robot is still checked against them). The planner
+            passes the held object's conservative volume at rest, for the lift and the extraction only.
+        """
         n = belief.config.n_max
         for name, s in (("ignore_slot", ignore_slot), ("held_slot", held_slot)):
             if s is not None and not 0 <= int(s) < n:
@@ -210,9 +271,17 @@ class BeliefCollisionChecker:
         if (held_slot is None) != (T_tcp_grid is None):
             raise ShapeError("T_tcp_grid: required with held_slot, and only then")
         ws = belief.config.workspace
+        if held_exempt is not None:
+            held_exempt = np.asarray(held_exempt)
+            if held_slot is None:
+                raise ShapeError("held_exempt: only with held_slot")
+            if held_exempt.shape != ws.shape or held_exempt.dtype != bool:
+                raise ShapeError(
+                    f"held_exempt: expected a bool {ws.shape} mask, got {held_exempt.dtype} {held_exempt.shape}"
+                )
         cons = volumes.conservative_in_shelf(belief)
         cons_ws = np.asarray(volumes.in_workspace(belief.models, cons, ws, cover=True))
-        net = np.asarray(belief.net_occluded)
+        net = np.asarray(volumes.floor_cleared(belief.net_occluded, self.floor_band_m, ws.voxel_m))
         keep = np.ones(n, bool)
         for s in (ignore_slot, held_slot):
             if s is not None:
@@ -224,49 +293,77 @@ class BeliefCollisionChecker:
         cap = self._max_clear + 2 * math.sqrt(3) * ws.voxel_m
         target = cons_ws[int(ignore_slot)] if ignore_slot is not None else np.zeros_like(net)
         self._full = distance.build(net | others | target, ws, pad, cap)
+        self._held_field = self._full
+        if held_exempt is not None:
+            self._held_field = distance.build((net | others | target) & ~held_exempt, ws, pad, cap)
+        self._cap_m = cap
         self._zone_field = self._full
         if ignore_slot is not None:
             near = np.asarray(distance.build(target, ws, 0, self.touch_m + ws.voxel_m).dist_m) <= self.touch_m
             self._zone_field = distance.build((net & ~near) | others, ws, pad, cap)
         self._held = None
-        self._np_fields = None
+        self._fast = None
         if held_slot is not None:
             T = np.asarray(T_tcp_grid, np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
                 raise ShapeError(f"T_tcp_grid: expected a finite (4, 4) pose, got shape {np.shape(T_tcp_grid)}")
             g = belief.models.grid
-            local = g.centres_np()[np.asarray(cons[int(held_slot)])]
+            local = g.centres_np()[np.asarray(cons)[int(held_slot)]]  # numpy indexing: no per-shape compilation
             pts = local @ T[:3, :3].T + T[:3, 3]
-            N = _bucket(len(pts))
-            self._held = (
-                self._full,
-                jnp.asarray(np.pad(pts, [(0, N - len(pts)), (0, 0)]), jnp.float32),
-                jnp.asarray(np.arange(N) < len(pts)),
-                jnp.float32(0.5 * math.sqrt(3) * g.voxel_m + self.margin_m),
-            )
+            N = max(1, math.ceil(len(pts) / HELD_CHUNK)) * HELD_CHUNK
+            pts_j, valid = np.pad(pts, [(0, N - len(pts)), (0, 0)]).astype(np.float32), np.arange(N) < len(pts)
+            chunks = [
+                (jax.device_put(pts_j[c : c + HELD_CHUNK]), jax.device_put(valid[c : c + HELD_CHUNK]))
+                for c in range(0, N, HELD_CHUNK)
+            ]  # (HELD_CHUNK, 3) float32 and (HELD_CHUNK,) bool each
+            clear = 0.5 * math.sqrt(3) * g.voxel_m + self.margin_m
+            self._held = (pts, chunks, clear, jax.device_put(np.float32(clear)))
         return self
 
     # ------------------------------------------------------------------ checks
 
-    def _kinematics(self, qs: np.ndarray):
+    def _pose(self, q: np.ndarray) -> bool:
+        """Set the model to configuration ``q`` (dof,); whether MuJoCo finds a robot-shelf or robot-robot pair
+        closer than ``margin_m``."""
         m, d = self.model, self.data
+        d.qpos[self._qpos] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_collision(m, d)
+        return d.ncon > 0 and bool(np.any(d.contact.dist[: d.ncon] < self.margin_m))
+
+    def _kinematics(self, qs: np.ndarray):
+        """For configurations (B, dof): (hit (B,), geom centres (B, G, 3), geom axes (B, G, 3), T_tcp (B, 4, 4))."""
+        m, d, tcp = self.model, self.data, self._tcp
         B = len(qs)
-        gpos, gaxis = np.zeros((B, len(self._geoms), 3)), np.zeros((B, len(self._geoms), 3))
+        xpos, xmat = np.empty((B, m.ngeom, 3)), np.empty((B, m.ngeom, 9))
         T_tcp = np.tile(np.eye(4), (B, 1, 1))
         hit = np.zeros(B, bool)
-        for i, q in enumerate(qs):
-            d.qpos[self._qadr] = q
+        for i in range(B):  # whole-array copies in the loop, the robot geoms' rows picked after it
+            hit[i] = self._pose(qs[i])
+            xpos[i], xmat[i] = d.geom_xpos, d.geom_xmat
+            T_tcp[i, :3, :3] = d.site_xmat[tcp].reshape(3, 3)
+            T_tcp[i, :3, 3] = d.site_xpos[tcp]
+        return hit, xpos[:, self._geoms], xmat[:, self._geoms, 2::3], T_tcp
+
+    def tcp_positions(self, qs) -> np.ndarray:
+        """(B, 3) world tcp positions (metres) of configurations (B, dof) by MuJoCo's kinematics (float64; within
+        ~1e-7 m of :meth:`RobotKinematics.fk`)."""
+        qs = np.asarray(qs, np.float64)
+        if qs.ndim != 2 or qs.shape[1] != self.robot.dof or not np.all(np.isfinite(qs)):
+            raise ShapeError(f"qs: expected a finite array of shape (B, {self.robot.dof}), got shape {qs.shape}")
+        m, d, tcp = self.model, self.data, self._tcp
+        out = np.empty((len(qs), 3))
+        for i in range(len(qs)):
+            d.qpos[self._qpos] = qs[i]
             mujoco.mj_kinematics(m, d)
-            mujoco.mj_collision(m, d)
-            hit[i] = d.ncon > 0 and bool(np.any(d.contact.dist[: d.ncon] < self.margin_m))
-            gpos[i] = d.geom_xpos[self._geoms]
-            gaxis[i] = d.geom_xmat[self._geoms].reshape(-1, 3, 3)[:, :, 2]
-            T_tcp[i, :3, :3] = d.site_xmat[self._tcp].reshape(3, 3)
-            T_tcp[i, :3, 3] = d.site_xpos[self._tcp]
-        return hit, gpos, gaxis, T_tcp
+            out[i] = d.site_xpos[tcp]
+        return out
 
     def check(self, qs) -> CollisionReport:
-        """Check (B, 7) configurations (radians) against the shelf, the robot itself and the belief."""
+        """Check (B, 7) configurations (radians) against the shelf, the robot itself and the belief.
+
+        The kernels run on batches padded to a power of four between MIN_BATCH and MAX_BATCH (chunks of
+        MAX_BATCH beyond), so each compiles at most once per size."""
         if self._full is None:
             raise RuntimeError("BeliefCollisionChecker.check: call update(belief) first")
         qs = np.asarray(qs, np.float64)
@@ -275,22 +372,19 @@ class BeliefCollisionChecker:
             raise ShapeError(f"qs: expected a finite array of shape (B, {dof}), got shape {qs.shape}")
         B = len(qs)
         shelf_self, gpos, gaxis, T_tcp = self._kinematics(qs)
-        P = _bucket(B)  # padded batch: few compilations
-        pad = [(0, P - B)] + [(0, 0)] * 2
-        gpos_j = jnp.asarray(np.pad(gpos, pad), jnp.float32)
-        gaxis_j = jnp.asarray(np.pad(gaxis, pad), jnp.float32)
-        belief_hit = np.asarray(self._belief_kernel(self._full, self._zone_field, gpos_j, gaxis_j, self._samples))[:B]
-        held_hit = np.zeros(B, bool)
-        if self._held is not None:
-            field, pts, valid, clear = self._held
-            h = jnp.asarray(self._seg_h, jnp.float32)[None, :, None]
-            seg_a, seg_b = gpos_j - gaxis_j * h, gpos_j + gaxis_j * h
-            k, (z0, z1) = self._shaft_k, self._shaft_span  # the shaft's part in the cup zone is exempt
-            seg_a = seg_a.at[:, k].set(gpos_j[:, k] + gaxis_j[:, k] * z0)
-            seg_b = seg_b.at[:, k].set(gpos_j[:, k] + gaxis_j[:, k] * z1)
-            T = jnp.asarray(np.pad(T_tcp, [(0, P - B), (0, 0), (0, 0)]), jnp.float32)
-            r = jnp.asarray(self._seg_r, jnp.float32)
-            held_hit = np.asarray(self._held_kernel(field, self._boxes, pts, valid, T, seg_a, seg_b, r, clear))[:B]
+        belief_hit, held_hit = np.zeros(B, bool), np.zeros(B, bool)
+        for i in range(0, B, MAX_BATCH):
+            n = min(MAX_BATCH, B - i)
+            P = _bucket(n)
+            gpos_j, gaxis_j = _f32(gpos[i : i + n], P), _f32(gaxis[i : i + n], P)
+            hits = self._belief_kernel(self._full, self._zone_field, gpos_j, gaxis_j, self._samples)
+            belief_hit[i : i + n] = np.asarray(hits)[:n]
+            if self._held is not None:
+                _, chunks, _, clear = self._held
+                T = _f32(T_tcp[i : i + n], P)
+                for pts, valid in chunks:
+                    args = (pts, valid, T, gpos_j, gaxis_j, self._seg_z, self._seg_r_j, clear)
+                    held_hit[i : i + n] |= np.asarray(self._held_kernel(self._held_field, self._boxes, *args))[:n]
         free = ~(shelf_self | belief_hit | held_hit)
         return CollisionReport(free=free, shelf_or_self=shelf_self, belief=belief_hit, held=held_hit)
 
@@ -302,68 +396,45 @@ class BeliefCollisionChecker:
         return bool(self.check(q[None]).free[0])
 
     def is_free_fast(self, q) -> bool:
-        """:meth:`is_free` for one (dof,) configuration (radians) without JAX dispatch (~80 us, not ~0.5 ms).
+        """:meth:`is_free` for one (dof,) configuration (radians) without JAX dispatch (tens of us, not ~0.5 ms).
 
-        The same test in float64 numpy, made more conservative by ``FAST_SLACK_M`` (10 um) so that it
-        never calls free what :meth:`check` (float32) calls colliding. With ``held_slot`` set it is
-        :meth:`is_free`.
+        The same tests in float64 numpy (:mod:`collision_np`), held object included, made more conservative
+        by ``FAST_SLACK_M`` (10 um) so that it never calls free what :meth:`check` (float32) calls colliding.
         """
         q = np.asarray(q, np.float64)
         if q.shape != (self.robot.dof,) or not np.all(np.isfinite(q)):
             raise ShapeError(f"q: expected a finite array of shape ({self.robot.dof},), got {q.shape}")
         if self._full is None:
             raise RuntimeError("BeliefCollisionChecker.is_free_fast: call update(belief) first")
-        if self._held is not None:
-            return self.is_free(q)
-        hit, gpos, gaxis, _ = self._kinematics(q[None])
-        if hit[0]:
+        if self._pose(q):
             return False
-        if self._np_fields is None:
-            self._np_fields = [_np_field(f) for f in (self._full, self._zone_field)]
-            self._np_samples = [
-                (np.asarray(z, np.float64), np.asarray(g), np.asarray(c, np.float64)) for z, g, c in self._samples
-            ]
-        for field, (z, geom, clear) in zip(self._np_fields, self._np_samples):
-            pts = gpos[0, geom] + gaxis[0, geom] * z[:, None]
-            near = _np_lower_bound(field, pts, nearest=True) - FAST_SLACK_M < clear  # <= the 8-centre bound
-            if np.any(near) and np.any(_np_lower_bound(field, pts[near]) - FAST_SLACK_M < clear[near]):
-                return False
-        return True
+        if self._fast is None:
+            self._fast = self._build_fast()
+        samples, held = self._fast
+        d = self.data
+        if samples.hits(d.geom_xpos, d.geom_xmat):
+            return False
+        if held is None:
+            return True
+        T = np.eye(4)
+        T[:3, :3] = d.site_xmat[self._tcp].reshape(3, 3)
+        T[:3, 3] = d.site_xpos[self._tcp]
+        gpos, gaxis = d.geom_xpos[self._geoms], d.geom_xmat[self._geoms, 2::3]
+        seg_a, seg_b = gpos + gaxis * self._seg_z_np[0, :, None], gpos + gaxis * self._seg_z_np[1, :, None]
+        return not held.hits(T, seg_a, seg_b)
 
-
-#: Extra clearance of :meth:`BeliefCollisionChecker.is_free_fast` over :meth:`~BeliefCollisionChecker.check`, metres.
-FAST_SLACK_M = 1e-5
-
-
-def _np_field(field: distance.DistanceField) -> tuple:
-    g = field.grid
-    return (
-        np.asarray(field.dist_m, np.float64).reshape(-1),
-        np.asarray(g.origin_m, np.float64),
-        float(g.voxel_m),
-        np.asarray(g.shape),
-    )
-
-
-def _np_lower_bound(field: tuple, pts: np.ndarray, nearest: bool = False) -> np.ndarray:
-    """(N,) :func:`distance.lower_bound` in numpy for points (N, 3); its 'inside' box grown by a hair, so
-    that it never returns +inf where the JAX version is finite. ``nearest``: the bound from the nearest
-    of the 8 centres only (cheaper, never larger)."""
-    flat, origin, v, shape = field
-    us = (pts - origin) / v - 0.5  # (N, 3) continuous centre indices
-    inside = np.all((us >= -0.5 - 1e-4) & (us <= shape - 0.5 + 1e-4), axis=1)
-    if nearest:
-        c = np.clip(np.floor(us + 0.5), 0, shape - 1)
-        lin = (c @ np.array([shape[1] * shape[2], shape[2], 1.0])).astype(np.int64)
-        return np.where(inside, flat[lin] - v * np.sqrt(np.sum((us - c) ** 2, axis=1)), np.inf)
-    ids = np.floor(us)[:, :, None] + (0.0, 1.0)  # (N, 3, 2) the two centres around each coordinate
-    np.clip(ids, 0, (shape - 1)[:, None], out=ids)
-    sq = (us[:, :, None] - ids) ** 2
-    lin = ids * np.array([shape[1] * shape[2], shape[2], 1.0])[:, None]
-    L = lin[:, 0, :, None, None] + lin[:, 1, None, :, None] + lin[:, 2, None, None, :]  # (N, 2, 2, 2)
-    S = sq[:, 0, :, None, None] + sq[:, 1, None, :, None] + sq[:, 2, None, None, :]
-    best = np.max((flat[L.astype(np.int64)] - v * np.sqrt(S)).reshape(len(pts), 8), axis=1)
-    return np.where(inside, best, np.inf)
+    def _build_fast(self) -> tuple[collision_np.RobotSamples, collision_np.HeldObject | None]:
+        full = collision_np.NpField.of(self._full)
+        zone = full if self._zone_field is self._full else collision_np.NpField.of(self._zone_field)
+        samples = collision_np.RobotSamples((full, zone), self._geoms, self.model.ngeom, self._np_samples)
+        held = None
+        if self._held is not None:
+            pts, _, clear, _ = self._held
+            held_field = full if self._held_field is self._full else collision_np.NpField.of(self._held_field)
+            held = collision_np.HeldObject(
+                pts, clear, held_field, self._boxes_np, np.asarray(self._seg_r), self._rigid, self._seg_tcp, self._cap_m
+            )
+        return samples, held
 
 
 def _quat_axis(quat: np.ndarray) -> np.ndarray:

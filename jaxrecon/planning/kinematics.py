@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -22,6 +24,9 @@ import pytorch_kinematics.mjcf as pk_mjcf
 import torch
 
 from jaxrecon.env import RobotInfo, ShapeError
+
+if TYPE_CHECKING:
+    from jaxrecon.planning.lines import LineTracker
 
 # pytorch-kinematics keys its MJCF joint-type map by mujoco.mjtJoint enums, which recent MuJoCo (here 4.x) no longer
 # hashes like the numpy ints that ``model.joint(i).type[0]`` returns (KeyError: np.int32(3)). Rekey it by int.
@@ -126,6 +131,15 @@ class RobotKinematics:
         self.q_high = np.asarray(robot.q_high, dtype=np.float64)
         self.dof = len(names)
         self._limits = torch.tensor(np.stack([self.q_low, self.q_high], 1), dtype=dtype)
+
+    @functools.cached_property
+    def lines(self) -> LineTracker:
+        """The batched straight-line tracker (:class:`jaxrecon.planning.lines.LineTracker`) of this robot,
+        built on first use and shared by everything holding this object (its compiled kernels are shared
+        by all trackers anyway)."""
+        from jaxrecon.planning.lines import LineTracker  # lines imports this module's constants
+
+        return LineTracker(self.robot)
 
     def fk(self, q: np.ndarray) -> np.ndarray:
         """(B, 4, 4) poses ``T_world_tcp`` for joint configurations ``q`` (B, dof), radians."""

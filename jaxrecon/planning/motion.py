@@ -25,13 +25,15 @@ from ompl import util as ou
 
 from jaxrecon.env import Motion, RobotInfo, ShapeError, SuctionEvent
 from jaxrecon.planning.collision import BeliefCollisionChecker
-from jaxrecon.planning.kinematics import RobotKinematics
+from jaxrecon.planning.kinematics import POS_TOL_M, ROT_TOL_RAD, RobotKinematics
 
 ou.setLogLevel(ou.LogLevel.LOG_NONE)
 
 #: Dense-path step bounds: a hair under the world's 1 degree per joint and 1 cm of tcp travel.
 MAX_JOINT_STEP_RAD = math.radians(1.0) * 0.98
 MAX_TCP_STEP_M = 0.01 * 0.98
+#: Margin of :meth:`MotionPlanner.densify`'s tcp bound for the difference of two FK implementations, metres.
+FK_HAIR_M = 1e-6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,6 +113,8 @@ class MotionPlanner:
         """Why a start or goal configuration is unusable, or ""."""
         if np.any(q < self.q_low - 1e-9) or np.any(q > self.q_high + 1e-9):
             return "outside the joint limits"
+        if self.checker.is_free_fast(q):  # never free where check collides: check only for the report
+            return ""
         r = self.checker.check(q[None])
         if not r.free[0]:
             parts = [k for k in ("shelf_or_self", "belief", "held") if getattr(r, k)[0]]
@@ -118,20 +122,37 @@ class MotionPlanner:
         return ""
 
     def densify(self, path: np.ndarray) -> np.ndarray:
-        """(N, 7) the waypoints of ``path`` (T, 7) with linear joint interpolation in between, every step
-        within ``max_joint_step_rad`` per joint and ``max_tcp_step_m`` of tcp travel (FK)."""
+        """(N, 7) the waypoints of ``path`` (T, 7), each exactly, with linear joint interpolation in between,
+        every step within ``max_joint_step_rad`` per joint and ``max_tcp_step_m`` of tcp travel (MuJoCo's
+        kinematics of the checker's model, ``FK_HAIR_M`` under the bound so that :meth:`RobotKinematics.fk`
+        keeps it too; per refinement round only the segments that still step too far)."""
         path = np.asarray(path, np.float64)
-        out = [path[:1]]
-        for qa, qb in zip(path[:-1], path[1:]):
-            n = max(1, math.ceil(np.max(np.abs(qb - qa)) / self.max_joint_step_rad))
-            for _ in range(30):
-                qs = qa + (np.arange(n + 1)[:, None] / n) * (qb - qa)
-                travel = np.max(np.linalg.norm(np.diff(self.kin.fk(qs)[:, :3, 3], axis=0), axis=1))
-                if travel <= self.max_tcp_step_m:
-                    break
-                n = math.ceil(n * travel / self.max_tcp_step_m * 1.05) + 1
-            out.append(qs[1:])
-        return np.vstack(out)
+        if path.ndim != 2 or path.shape[0] < 1 or path.shape[1] != self.dof or not np.all(np.isfinite(path)):
+            raise ShapeError(f"path: expected a finite (T >= 1, {self.dof}) array, got shape {path.shape}")
+        qa, dq = path[:-1], np.diff(path, axis=0)
+        n = np.maximum(1, np.ceil(np.max(np.abs(dq), axis=1, initial=0.0) / self.max_joint_step_rad)).astype(int)
+        pieces = [None] * len(dq)  # per segment: its waypoints (n + 1, 7), start and end included
+        todo = np.arange(len(dq))
+        for _ in range(30):
+            if len(todo) == 0:
+                break
+            qs = [qa[k] + (np.arange(n[k] + 1)[:, None] / n[k]) * dq[k] for k in todo]
+            for k, q in zip(todo, qs):
+                q[-1] = path[k + 1]  # each waypoint exactly, not qa + 1 * (qb - qa)
+            tcp = self.checker.tcp_positions(np.vstack(qs))
+            ends = np.cumsum([len(q) for q in qs])
+            step = np.linalg.norm(np.diff(tcp, axis=0), axis=1)
+            bad = []
+            for k, q, e in zip(todo, qs, ends):
+                travel = float(np.max(step[e - len(q) : e - 1]))  # the steps within this segment
+                pieces[k] = q
+                if travel > self.max_tcp_step_m - FK_HAIR_M:
+                    n[k] = math.ceil(n[k] * travel / self.max_tcp_step_m * 1.05) + 1
+                    bad.append(k)
+            todo = np.array(bad, int)
+        if len(todo):
+            raise RuntimeError(f"densify: segments {todo.tolist()} still step more than {self.max_tcp_step_m} m")
+        return np.vstack([path[:1]] + [q[1:] for q in pieces])
 
     def recheck(self, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(dense (N, 7), free (N,) bool): :meth:`densify` and one batched check of every waypoint."""
@@ -150,7 +171,7 @@ class MotionPlanner:
         space.setBounds(bounds)
         ss = og.SimpleSetup(space)
         fast, dof = self.checker.is_free_fast, self.dof
-        ss.setStateValidityChecker(lambda s: fast(np.fromiter((s[j] for j in range(dof)), np.float64, dof)))
+        ss.setStateValidityChecker(lambda s: fast(s[0:dof]))
         ss.getSpaceInformation().setStateValidityCheckingResolution(resolution)
         ss.setPlanner(og.RRTConnect(ss.getSpaceInformation()))
         space.setup()
@@ -232,6 +253,8 @@ class MotionPlanner:
         ``keep_orientation``: hold the start's tcp rotation (``T_goal``'s rotation is ignored);
         otherwise the rotation is interpolated (geodesic) to ``T_goal``'s. Fails ("ik_failed") if any
         waypoint's IK fails or moves a joint by more than ``max_jump_rad`` from the previous waypoint.
+        The waypoints are tracked by :class:`jaxrecon.planning.lines.LineTracker` (``self.kin.lines``;
+        accepted by float64 FK within the IK tolerances and the joint limits).
         """
         t0 = time.perf_counter()
         qs = self._q(q_start, "q_start")
@@ -253,26 +276,20 @@ class MotionPlanner:
         p0, p1 = T0[:3, 3], Tg[:3, 3]
         n = max(1, math.ceil(np.linalg.norm(p1 - p0) / step_m))
         R_rel = T0[:3, :3].T @ (T0[:3, :3] if keep_orientation else Tg[:3, :3])
-        axis, angle = _log_rotation(R_rel)
+        _, angle = _log_rotation(R_rel)
         n = max(n, math.ceil(angle / math.radians(2.0)))
-        path, q = [qs], qs
-        for k in range(1, n + 1):
-            s = k / n
-            T = np.eye(4)
-            T[:3, :3] = T0[:3, :3] @ _exp_rotation(axis, s * angle)
-            T[:3, 3] = p0 + s * (p1 - p0)
-            t = time.perf_counter()
-            r = self.kin.ik(T[None], q_seed=q, restarts=0)
-            timings["ik"] += time.perf_counter() - t
-            if not r.ok[0]:
-                return done(None, "ik_failed", f"IK failed at waypoint {k} of {n}")
-            jump = float(np.max(np.abs(r.q[0] - q)))
-            if jump > max_jump_rad:
-                return done(None, "ik_failed", f"IK jumped {math.degrees(jump):.1f} deg at waypoint {k} of {n}")
-            q = r.q[0]
-            path.append(q)
         t = time.perf_counter()
-        dense, free = self.recheck(np.array(path))
+        line = self.kin.lines.track(qs[None], T0, Tg, n, keep_orientation=keep_orientation, max_jump_rad=max_jump_rad)
+        timings["ik"] = time.perf_counter() - t
+        if not line.ok[0].all():
+            k = int(np.argmin(line.ok[0]))  # the first failed waypoint (0-based)
+            jump = float(line.jump_rad[0, k])
+            fits = line.pos_err_m[0, k] <= POS_TOL_M and line.rot_err_rad[0, k] <= ROT_TOL_RAD
+            if fits and jump > max_jump_rad:
+                return done(None, "ik_failed", f"IK jumped {math.degrees(jump):.1f} deg at waypoint {k + 1} of {n}")
+            return done(None, "ik_failed", f"IK failed at waypoint {k + 1} of {n}")
+        t = time.perf_counter()
+        dense, free = self.recheck(np.vstack([qs[None], line.q[0]]))
         timings["recheck"] = time.perf_counter() - t
         if not free.all():
             first = int(np.flatnonzero(~free)[0])
@@ -293,9 +310,3 @@ def _log_rotation(R: np.ndarray) -> tuple[np.ndarray, float]:
         a = M[:, int(np.argmax(np.diag(M)))]
         return a / np.linalg.norm(a), angle
     return w / np.linalg.norm(w), angle
-
-
-def _exp_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (Rodrigues)."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K

@@ -8,13 +8,21 @@ never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is 
 * Every free-space motion comes from :class:`MotionPlanner` (dense, re-checked); every straight line from
   ``cartesian_path`` (dense, re-checked) with the checker configured for what is held (invariant 2).
 * The extraction is a straight tcp line along -x (the shelf's outward normal) checked with the held object's
-  conservative volume against unrevealed space and the other objects (invariant 3).
+  conservative volume against unrevealed space and the other objects (invariant 3); before anything moves, the
+  sweep of that volume (lifted) must meet no other object and no never-observed-free space
+  (:func:`extraction_problem`), else the target is refused.
 * The 2 cm vertical lift after attaching (and the matching lowering before detaching) cannot be checked with
   the held-object checker: at rest the held volume's bottom voxels straddle the floor. It is checked instead
   by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
-  pose by the full held check, and (c) the space the held volume sweeps into, the column of each grid column
-  of the conservative volume from its top up by the lift, which must be free of never-observed-free space and
-  of other objects (the volume's own space is the object's).
+  pose by the held check, and (c) :func:`lift_sweep_problem` (objects do not stack: nothing may be seen above
+  the observed top).
+* Rest-region exemption (the paper's extraction condition: objects are convex and lie in the sweep of their
+  visible surface along -x): along the lift and the extraction, and their reverses when putting back, the held
+  object's true body moves only through its own rest space, the columns above its true footprint (no other object
+  there: objects do not stack) and the space in front of its visible front, which is checked. So for these lines
+  only, the held volume is not checked against belief obstacles inside its conservative volume at rest (other
+  objects' conservative volumes may overlap it where both are unseen: the shadow behind the object); the robot
+  itself is checked against everything.
 
 Known-empty prior: an object standing where it was first seen lies inside the shelf
 (``volumes.conservative_in_shelf`` cuts its conservative volume to the workspace). When it is grasped, the grid
@@ -79,6 +87,11 @@ class Planner:
     Attributes:
       held_slot, T_tcp_grid: the held object's slot and its grid pose in the tcp frame (None when not holding).
       time_limit_s: planning time limit per motion-planning call.
+      floor_band_m: ASSUMPTION (objects stand upright on the floor and are taller than this plus a voxel; the
+        benchmark's are at least 9 cm): never-observed-free voxels of the floor band under space seen free
+        hold no object (:func:`volumes.floor_cleared`), for the checker, placements and set-downs. One view at a
+        grazing angle never observes a thin layer of floor-level voxels free, which would otherwise block the
+        lowest 2 cm above the floor everywhere behind the first objects. 0 disables it.
     """
 
     env: Environment
@@ -91,6 +104,7 @@ class Planner:
     held_slot: int | None = None
     T_tcp_grid: np.ndarray | None = None
     time_limit_s: float = 3.0
+    floor_band_m: float = 0.01
     timings_s: dict = dataclasses.field(default_factory=lambda: {k: 0.0 for k in PHASES})
     motions: int = 0
 
@@ -99,7 +113,7 @@ class Planner:
         """A context for ``env``; senses once when no belief is given."""
         robot = env.robot
         kin = RobotKinematics(robot)
-        checker = BeliefCollisionChecker(robot, env.shelf)
+        checker = BeliefCollisionChecker(robot, env.shelf, floor_band_m=config.get("floor_band_m", 0.01))
         b = init_belief(PerceptionConfig.for_shelf(env.shelf)) if belief is None else belief
         ctx = Planner(env, kin, checker, MotionPlanner(robot, checker, kin), b, np.random.default_rng(seed),
                       jax.random.key(seed), **config)  # fmt: skip
@@ -151,10 +165,13 @@ class Planner:
             r = self.motion.plan(self.q(), q_goal, time_limit_s=self.time_limit_s, seed=int(self.rng.integers(1 << 30)))
         return (r.path, "") if r.ok else (None, f"{label}: {r.status}: {r.reason}")
 
-    def line(self, T_goal: np.ndarray, label: str, q_start=None) -> tuple[np.ndarray | None, str]:
+    def line(
+        self, T_goal: np.ndarray, label: str, q_start=None, keep_orientation: bool = True
+    ) -> tuple[np.ndarray | None, str]:
+        """A dense checked straight tcp line to ``T_goal`` (rotation held, or interpolated to ``T_goal``'s)."""
         with self.timed("motion_planning"):
             q0 = self.q() if q_start is None else q_start
-            r = self.motion.cartesian_path(q0, T_goal, step_m=0.005)
+            r = self.motion.cartesian_path(q0, T_goal, step_m=0.005, keep_orientation=keep_orientation)
         return (r.path, "") if r.ok else (None, f"{label}: {r.status}: {r.reason}")
 
     def free_ik(self, T_world_tcp: np.ndarray, q_seed: np.ndarray, n_seeds: int = 32) -> np.ndarray | None:
@@ -234,25 +251,56 @@ def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
     return out
 
 
+def sweep_volume(vol_ws: np.ndarray, lift_voxels: int = 0) -> np.ndarray:
+    """(X, Y, Z) bool: the space a workspace volume ``vol_ws`` (X, Y, Z) sweeps when pulled along -x out of the
+    shelf after being lifted by ``lift_voxels`` whole voxels: every voxel of a lifted (y, z) row at or in front
+    of that row's back-most voxel of the volume."""
+    vol = np.asarray(vol_ws, bool)
+    if lift_voxels:
+        vol = np.concatenate([np.zeros_like(vol[:, :, :lift_voxels]), vol[:, :, :-lift_voxels]], axis=2)
+    X = vol.shape[0]
+    back = np.where(vol.any(axis=0), X - 1 - np.argmax(vol[::-1], axis=0), -1)  # (Y, Z)
+    return np.arange(X)[:, None, None] <= back[None]
+
+
+def extraction_problem(belief: Belief, slot: int, lift_m: float) -> str:
+    """Why pulling ``slot`` straight out (lifted by ``lift_m``) would sweep unsafe space, or "": the sweep
+    (:func:`sweep_volume`) of its conservative volume meets another object's conservative volume or
+    never-observed-free space outside every object's volume (the held checker checks the executed line too)."""
+    ws = belief.config.workspace
+    cons_ws = workspace_cons(belief)
+    sweep = sweep_volume(cons_ws[slot], math.ceil(lift_m / ws.voxel_m - 1e-9)) & ~cons_ws[slot]
+    others = [int(j) for j in np.flatnonzero(np.asarray(belief.models.label) >= 0) if j != slot]
+    hit = [j for j in others if np.any(cons_ws[j] & sweep)]
+    if hit:
+        return f"the extraction sweep of object {slot} meets objects {hit}"
+    hidden = int(np.count_nonzero(np.asarray(belief.net_occluded) & sweep & ~np.any(cons_ws, axis=0)))
+    if hidden:
+        return f"the extraction sweep of object {slot} meets {hidden} never-observed-free voxels"
+    return ""
+
+
 def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     """Why lifting ``slot`` (at its belief pose) by ``lift_m`` would move it into unsafe space, or "".
 
-    The swept space beyond the volume's own is, per grid column (the grid is axis-aligned with world z), the
-    voxels from the column's top up by ``lift_m``; each must lie in a workspace voxel at least one voxel away
-    from never-observed-free space (other than this object's) and from every other object's volume.
+    Objects do not stack (the paper's assumption), so the columns over the object's true footprint hold no other
+    object and lifting it cannot meet one; the shelf is checked by the held check at the lifted pose. This is
+    a check of that assumption where it can be seen: over every grid column of the observed (optimistic)
+    volume, the voxels from the column's top up by ``lift_m`` must lie at least one workspace voxel away from
+    never-observed-free space (other than this object's) and from every other object's volume.
+    (The grid is axis-aligned with world z.)
     """
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
-    if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-6):
+    if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
         return "the grid is not upright"
-    cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
+    opt = np.asarray(volumes.optimistic(belief.models))[slot]
     g = belief.models.grid
-    top = np.where(cons.any(axis=2), cons.shape[2] - 1 - np.argmax(cons[:, :, ::-1], axis=2), -1)
+    top = np.where(opt.any(axis=2), opt.shape[2] - 1 - np.argmax(opt[:, :, ::-1], axis=2), -1)
     n = math.ceil(lift_m / g.voxel_m) + 1
     cols = np.argwhere(top >= 0)
     if len(cols) == 0:
-        return "no conservative volume"
-    ext = [np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)]
-    ext = np.concatenate(ext)
+        return "no observed volume"
+    ext = np.concatenate([np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)])
     local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
     pts = local @ T[:3, :3].T + T[:3, 3]
     cons_ws = workspace_cons(belief)
@@ -261,6 +309,25 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     bad = _ws_lookup(belief, _dilate(others | hidden, 1), pts)
     if bad.any():
         return f"{int(bad.sum())} of {len(pts)} voxels swept by the lift meet hidden space or another object"
+    return ""
+
+
+def rest_problem(belief: Belief, slot: int, T_world_grid: np.ndarray, floor_band_m: float = 0.0) -> str:
+    """Why setting ``slot`` down with its grid at ``T_world_grid`` would put it into unsafe space, or "": its
+    conservative voxels there must lie at least one voxel away from every other object's conservative volume and
+    from never-observed-free space (other than its own current volume; the floor band cleared as in
+    :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption)."""
+    cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
+    pts = slot_points(belief, slot, cons, T_world_grid)
+    if len(pts) == 0:
+        return "no conservative volume"
+    ws = belief.config.workspace
+    cons_ws = workspace_cons(belief)
+    others = np.delete(cons_ws, slot, axis=0).any(axis=0)
+    hidden = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~cons_ws[slot]
+    bad = _ws_lookup(belief, _dilate(others | hidden, 1), pts)
+    if bad.any():
+        return f"{int(bad.sum())} of {len(pts)} voxels at the placement meet hidden space or another object"
     return ""
 
 
@@ -329,6 +396,16 @@ def refusal(belief: Belief, slot: int) -> str:
     return ""
 
 
-from jaxrecon.planning.sensing import blockers, rearrange, reconstruct, sweep_and_cone  # noqa: E402
+from jaxrecon.planning.rearrange import RearrangeConfig, blockers, rearrange, sweep_and_cone  # noqa: E402
+from jaxrecon.planning.sensing import ReconstructConfig, reconstruct  # noqa: E402
 
-__all__ = ["Planner", "PrimitiveResult", "reconstruct", "rearrange", "sweep_and_cone", "blockers"]
+__all__ = [
+    "Planner",
+    "PrimitiveResult",
+    "ReconstructConfig",
+    "RearrangeConfig",
+    "reconstruct",
+    "rearrange",
+    "sweep_and_cone",
+    "blockers",
+]

@@ -1,0 +1,354 @@
+"""Pick and place with the suction tool: grasp an object's observed front face, lift it, pull it straight out of
+the shelf (:func:`pick`); put it back where it stood (:func:`put_back`) or set it down at a new placement
+(:func:`place`). Used by ``reconstruct`` and ``rearrange`` (see :mod:`jaxrecon.planning.primitives` for the
+safety rules these follow).
+
+Every executed line is planned by ``MotionPlanner.cartesian_path`` (dense, re-checked) or ``MotionPlanner.plan``
+with the checker configured for what is held; the kinematic walks here (:func:`walk`) only choose IK families.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from jaxrecon.env import SuctionEvent
+from jaxrecon.perception import volumes
+from jaxrecon.perception.belief import Belief
+from jaxrecon.perception.update import grasp_offset
+from jaxrecon.planning.primitives import (
+    Planner,
+    grasp_point,
+    lift_sweep_problem,
+    mark_outside_empty,
+    rest_problem,
+    set_grid_pose,
+    slot_points,
+    tcp_pose,
+    workspace_cons,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspConfig:
+    """Distances of the pick-and-place lines, metres."""
+
+    pregrasp_m: float = 0.05  # tcp this far in front of the face before the straight approach
+    standoff_m: float = 0.0015  # tcp this far in front of the observed face at the attach
+    lift_m: float = 0.02
+    #: The held volume's voxel faces end this far in front of the shelf (x = 0) after extraction.
+    out_margin_m: float = 0.015
+    #: PRIOR on object size (see primitives' module docs); None disables it.
+    assumed_max_depth_m: float | None = 0.16
+    #: Random IK seeds tried for the family of a pick or a placement.
+    family_seeds: int = 160
+
+
+@dataclasses.dataclass
+class Pick:
+    """A held object and the executed straight segments that got it out (each a dense (T, 7) path).
+
+    Attributes:
+      slot: the held slot.
+      approach: pre-grasp -> touch; lift: touch -> lifted; extract: lifted -> out of the shelf.
+      executed: the segments executed so far after the attach, in order (``[touch]``, then lift, extract).
+      q_out: the configuration after the extraction (None until it is executed).
+      rest_ws: (X, Y, Z) bool workspace mask of its conservative volume at rest (when grasped): the held volume's
+        exemption along the lift, the extraction and their reverses (see :mod:`jaxrecon.planning.primitives`).
+    """
+
+    slot: int
+    approach: np.ndarray
+    lift: np.ndarray
+    extract: np.ndarray | None = None
+    executed: list = dataclasses.field(default_factory=list)
+    q_out: np.ndarray | None = None
+    rest_ws: np.ndarray | None = None
+
+    @property
+    def q_touch(self) -> np.ndarray:
+        return self.approach[-1]
+
+
+def event(index: int, kind: str, obj) -> SuctionEvent:
+    return SuctionEvent(int(index), kind, obj)
+
+
+def cons_in_shelf(b: Belief, i: int) -> np.ndarray:
+    return np.asarray(volumes.conservative_in_shelf(b))[i]
+
+
+def walk(ctx: Planner, qs: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: float = 0.005):
+    """Kinematics only (no collision check): straight tcp lines T0 -> T1 (fixed rotation, waypoints at most
+    ``step_m`` apart) tracked from each of the (B, 7) start configurations ``qs`` in one batch, as
+    ``cartesian_path`` does (5 degree jump limit). Returns (B, K, 7) waypoints (NaN after a break) and (B,)
+    whether each line is complete. Used only to choose IK families; every executed line is planned and checked
+    by ``cartesian_path``."""
+    qs = np.asarray(qs, np.float64).reshape(-1, ctx.kin.dof)
+    n = max(1, int(np.ceil(np.linalg.norm(np.asarray(T1)[:3, 3] - np.asarray(T0)[:3, 3]) / step_m)))
+    if len(qs) == 0:
+        return np.zeros((0, n, ctx.kin.dof)), np.zeros(0, bool)
+    with ctx.timed("ik"):
+        r = ctx.kin.lines.track(qs, T0, T1, n, keep_orientation=True)
+    return r.q, np.asarray(r.complete)
+
+
+def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160) -> np.ndarray | None:
+    """An end configuration at ``T_end``, free under the checker as configured, from which the straight chain
+    end -> touch -> lift -> out is kinematically continuous and whose lift -> out walk keeps the robot clear of
+    the shelf and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the
+    lifted pose from random seeds, keep the solutions whose walk reaches ``T_out``, walk them to ``T_touch``
+    and on to ``T_end`` (all walks batched); nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
+    placement, the retreat's end."""
+    kin = ctx.kin
+    seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
+    with ctx.timed("ik"):
+        ik = kin.ik(np.repeat(T_lift[None], n_seeds, 0), q_seed=seeds, restarts=0, max_iterations=200)
+    q_lift = ik.q[ik.ok]
+    out, ok = walk(ctx, q_lift, T_lift, T_out)
+    q_lift, out = q_lift[ok], out[ok]
+    touch, ok = walk(ctx, q_lift, T_lift, T_touch)
+    q_lift, out, touch = q_lift[ok], out[ok], touch[ok]
+    end, ok = walk(ctx, touch[:, -1], T_touch, T_end)
+    cands, out = end[ok, -1], out[ok]
+    if len(cands) == 0:
+        return None
+    with ctx.timed("motion_planning"):
+        free = np.asarray(ctx.checker.check(cands).free)
+        if free.any():
+            walked = ctx.checker.check(out[free].reshape(-1, kin.dof)).shelf_or_self.reshape(int(free.sum()), -1)
+            free[np.flatnonzero(free)[walked.any(axis=1)]] = False
+    if not free.any():
+        return None
+    cands = cands[free]
+    return cands[np.argmin(np.linalg.norm(cands - ctx.env.robot.q_home, axis=1))]
+
+
+def out_distance(b: Belief, i: int, out_margin_m: float, T_world_grid=None) -> float:
+    """How far (metres, along -x) the held volume of ``i`` (at ``T_world_grid``, default its belief pose) must
+    travel for its voxel faces to end ``out_margin_m`` in front of the shelf (x = 0)."""
+    pts = slot_points(b, i, cons_in_shelf(b, i), T_world_grid)
+    return float(pts[:, 0].max() + b.models.grid.voxel_m / 2 + out_margin_m)
+
+
+def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False) -> tuple[Pick | None, str]:
+    """Grasp ``i`` on its observed front face, lift it by ``lift_m`` and pull it straight out along -x.
+
+    The caller has checked that ``i`` may be touched. On success the robot holds ``i`` out of the shelf
+    (``ctx.held_slot``, ``ctx.T_tcp_grid`` set; the belief carries the known-empty cuts of the held volume)
+    and the :class:`Pick` says how to put it back. On failure: (None, why); if it failed after the attach,
+    the object was put back first (:func:`put_back`), and the reason says whether that worked.
+    ``fail_after_attach`` (testing only) fails on purpose right after the attach.
+    """
+    b = ctx.belief
+    face = grasp_point(b, i)
+    if face is None:
+        return None, f"object {i} has no observed surface"
+    T_touch = tcp_pose(face - [cfg.standoff_m, 0, 0])
+    T_pre = tcp_pose(face - [cfg.pregrasp_m, 0, 0])
+    T_lift = T_touch.copy()
+    T_lift[2, 3] += cfg.lift_m
+    # The held volume as it will be after the attach (with the prior), lifted: how far the extraction goes.
+    b_held = mark_outside_empty(b, i, face[0], cfg.assumed_max_depth_m)
+    T_out = T_lift.copy()
+    T_out[0, 3] -= out_distance(b_held, i, cfg.out_margin_m)
+    ctx.checker.update(b)
+    q_pre = family(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds)
+    if q_pre is None:
+        return None, f"no free pre-grasp of object {i} from which the extraction is reachable"
+    path, why = ctx.plan(q_pre, "to pre-grasp")
+    if path is None:
+        return None, why
+    why = ctx.execute(path, f"to pre-grasp {i}")
+    if why:
+        return None, why
+    # Straight approach, the target exempt for the cup zone only.
+    ctx.checker.update(b, ignore_slot=i)
+    approach, why = ctx.line(T_touch, "approach")
+    if approach is None:
+        return None, why
+    lift, why = ctx.line(T_lift, "lift", q_start=approach[-1])
+    if lift is None:
+        return None, why
+    why = lift_sweep_problem(b, i, cfg.lift_m)
+    if why:
+        return None, f"lift: {why}"
+    why = ctx.execute(approach, f"approach {i}", events=[event(len(approach) - 1, "attach", i)])
+    if why:
+        back = approach[::-1][np.argmin(np.max(np.abs(approach[::-1] - ctx.q()), axis=1)) :]
+        ctx.execute(back, "retreat after failed attach")
+        return None, why
+    # Holding i: the held volume rides the tcp. Its outside-the-shelf voxels (and, by the prior, those deeper
+    # than assumed_max_depth_m behind its front) are known empty.
+    ctx.belief = b_held
+    ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
+    p = Pick(i, approach, lift, executed=[approach[-1:]], rest_ws=workspace_cons(b_held)[i])
+
+    def fail(reason: str) -> tuple[None, str]:
+        return None, f"{reason}; {recovery_note(put_back(ctx, p, cfg))}"
+
+    if fail_after_attach:
+        return fail("injected failure after the attach")
+    ctx.checker.update(b_held, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws)
+    if not ctx.checker.check(lift[-1:]).free[0]:
+        return fail("the held object is not free at the lifted pose")
+    p.executed = [lift]
+    why = ctx.execute(lift, f"lift {i}")
+    if why:
+        return fail(why)
+    extract, why = ctx.line(T_out, "extract")
+    if extract is None:
+        return fail(why)
+    p.extract = extract
+    p.executed.append(extract)
+    why = ctx.execute(extract, f"extract {i}")
+    if why:
+        return fail(why)
+    p.q_out = extract[-1]
+    return p, ""
+
+
+def recovery_note(problem: str) -> str:
+    return "object put back" if not problem else f"recovery failed: {problem}"
+
+
+def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
+    """Holding ``p.slot``: back to the post-extraction pose if the robot left it (planned, held checker), then
+    the executed straight segments reversed (each re-checked with the held checker, from the configuration
+    nearest to where the robot is), lower with the lift reversed and detach, retreat along the approach reversed.
+    "" or why not (the message says whether the object is still held)."""
+    i = p.slot
+    ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
+    if p.q_out is not None and np.max(np.abs(ctx.q() - p.q_out)) > 1e-9:
+        on_line = np.min(np.max(np.abs(p.executed[-1] - ctx.q()), axis=1)) <= 1e-6
+        if not on_line:
+            why = _plan_and_go(ctx, p.q_out, "back to the post-extraction pose", f"return {i}")
+            if why:
+                return why + " (object still held)"
+    ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws)
+    for seg in p.executed[:0:-1]:
+        back = seg[::-1]
+        back = back[int(np.argmin(np.max(np.abs(back - ctx.q()), axis=1))) :]
+        if np.max(np.abs(back[0] - ctx.q())) > 1e-6 or not ctx.recheck(back):
+            return "the way back into the shelf is not free (object still held)"
+        why = ctx.execute(back, f"insert {i}")
+        if why:
+            return why + " (object still held)"
+    down = p.executed[0][::-1]
+    down = down[int(np.argmin(np.max(np.abs(down - ctx.q()), axis=1))) :]
+    if np.max(np.abs(down[0] - ctx.q())) > 1e-6:
+        return "not on the lift line (object still held)"
+    T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
+    why = _lower_and_release(ctx, i, cfg, down, T_rest, f"place back {i}")
+    if why:
+        return why
+    retreat = p.approach[::-1]
+    if not ctx.recheck(retreat):
+        return "the retreat is not free (object placed back)"
+    return ctx.execute(retreat, f"retreat {i}")
+
+
+def _plan_and_go(ctx: Planner, q_goal: np.ndarray, plan_label: str, label: str) -> str:
+    """Plan a motion to ``q_goal`` with the checker as configured and execute it; "" or why not."""
+    path, why = ctx.plan(q_goal, plan_label)
+    return why if path is None else ctx.execute(path, label)
+
+
+def _lower_and_release(ctx: Planner, i: int, cfg: GraspConfig, down: np.ndarray, T_rest, label: str) -> str:
+    """Lower the held ``i`` along the dense path ``down`` (ending at rest pose ``T_rest`` of its grid) and detach.
+    The checker is left configured with ``ignore_slot=i`` (the cup touches ``i``)."""
+    b = ctx.belief = set_grid_pose(ctx.belief, i, T_rest)  # where the lowering puts it (same tcp as the grasp)
+    ctx.checker.update(b, ignore_slot=i)
+    with ctx.timed("motion_planning"):
+        why = lift_sweep_problem(b, i, cfg.lift_m) if len(down) > 1 else ""
+    if why or not ctx.recheck(down):
+        return f"lowering is not safe: {why or 'robot collides'} (object still held)"
+    why = ctx.execute(down, label, events=[event(len(down) - 1, "detach", None)])
+    if why:
+        return why + " (object may still be held)"
+    ctx.held_slot, ctx.T_tcp_grid = None, None
+    return ""
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaceGoal:
+    """A placement's tcp poses (world frame) with the grasp of the pick, and the chosen end configuration.
+
+    Attributes:
+      T_world_grid: the held grid's pose at rest at the placement; T_rest: the tcp there; T_lift: lifted by
+        ``lift_m``; T_out: pulled out of the shelf along -x; T_retreat: the tcp backed off along its axis.
+      q_end: a configuration at ``T_retreat`` from which retreat, lowering and insertion are continuous.
+    """
+
+    T_world_grid: np.ndarray
+    T_rest: np.ndarray
+    T_lift: np.ndarray
+    T_out: np.ndarray
+    T_retreat: np.ndarray
+    q_end: np.ndarray
+
+
+def place_goal(ctx: Planner, T_world_grid: np.ndarray, cfg: GraspConfig, n_seeds: int = 48) -> PlaceGoal | None:
+    """The tcp poses of setting the held object down with its grid at ``T_world_grid`` (same grasp), validated
+    by IK (a continuous family through insertion, lowering and retreat; the end free under the checker as
+    configured, which should be the belief without the held slot); None if no family is found."""
+    i = ctx.held_slot
+    T_rest = np.asarray(T_world_grid, np.float64) @ np.linalg.inv(ctx.T_tcp_grid)
+    T_lift = T_rest.copy()
+    T_lift[2, 3] += cfg.lift_m
+    T_lift_grid = T_lift @ ctx.T_tcp_grid
+    T_out = T_lift.copy()
+    T_out[0, 3] -= out_distance(ctx.belief, i, cfg.out_margin_m, T_lift_grid)
+    T_retreat = T_rest.copy()
+    T_retreat[:3, 3] -= cfg.pregrasp_m * T_rest[:3, 2]
+    q_end = family(ctx, T_lift, T_out, T_rest, T_retreat, n_seeds)
+    if q_end is None:
+        return None
+    return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, q_end)
+
+
+def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
+    """Holding an object out of the shelf: carry it to ``goal.T_out`` (planned with the held checker), insert it
+    straight along +x, lower and detach it, retreat along the tool axis. "" or why not (the message says
+    whether the object is still held). The belief's grid pose of the object is its placed pose.
+    :func:`primitives.rest_problem` must hold at the placement (with ``ctx.floor_band_m``)."""
+    i = ctx.held_slot
+    kin = ctx.kin
+    why = rest_problem(ctx.belief, i, goal.T_world_grid, ctx.floor_band_m)
+    if why:
+        return f"placement: {why} (object still held)"
+    # The insertion's start: the goal family's configuration walked back up from the retreat pose and out.
+    q = goal.q_end[None]
+    for T0, T1 in ((goal.T_retreat, goal.T_rest), (goal.T_rest, goal.T_lift), (goal.T_lift, goal.T_out)):
+        path, ok = walk(ctx, q, T0, T1)
+        if not ok[0]:
+            return "the placement's IK family broke (object still held)"
+        q = path[:, -1]
+    q_out = q[0]
+    ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
+    why = _plan_and_go(ctx, q_out, "to the placement", f"carry {i}")
+    if why:
+        return why + " (object still held)"
+    insert, why = ctx.line(goal.T_lift, "insert")
+    if insert is None:
+        return why + " (object still held)"
+    why = ctx.execute(insert, f"insert {i}")
+    if why:
+        return why + " (object still held)"
+    # The lowering: a straight line down to the rest pose, checked for the robot with the target exempt.
+    saved = ctx.belief
+    ctx.belief = set_grid_pose(ctx.belief, i, goal.T_world_grid)
+    ctx.checker.update(ctx.belief, ignore_slot=i)
+    down, why = ctx.line(goal.T_rest, "lower", keep_orientation=False)  # ends at the planned rotation
+    ctx.belief = saved
+    if down is None:
+        return why + " (object still held)"
+    T_rest_grid = kin.fk(down[-1:])[0] @ ctx.T_tcp_grid
+    why = _lower_and_release(ctx, i, cfg, down, T_rest_grid, f"place {i}")
+    if why:
+        return why
+    retreat, why = ctx.line(goal.T_retreat, "retreat")
+    if retreat is None:
+        return why + " (object placed)"
+    return ctx.execute(retreat, f"retreat {i}")

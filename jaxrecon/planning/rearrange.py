@@ -1,0 +1,233 @@
+"""``rearrange(i)`` (paper section 5): clear object ``i``'s sweep volume and vision cone of other objects by moving
+the reconstructed ones to sampled placements; refuse when a blocker is not reconstructed.
+
+Per blocker (front-most first): the free placements come from one batched convolution of the blocker's
+conservative footprint at K yaws over a 2-D collision map of the floor (:mod:`jaxrecon.planning.placement`)
+that also blocks ``i``'s sweep volume, vision cone and conservative volume; a placement must be reachable by a
+straight push along +x from outside the shelf (every footprint along the way free too). Sampled placements are
+validated by IK with the grasp the pick will use (a continuous family through insertion, lowering and retreat)
+before anything moves; then the blocker is picked, carried and set down (:mod:`jaxrecon.planning.grasping`),
+every motion planned and checked with the held object's conservative volume. All loops are bounded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrecon.perception import order, volumes
+from jaxrecon.perception.belief import Belief
+from jaxrecon.planning import placement
+from jaxrecon.planning.grasping import (
+    GraspConfig,
+    PlaceGoal,
+    family,
+    out_distance,
+    pick,
+    place,
+    put_back,
+    recovery_note,
+)
+from jaxrecon.planning.primitives import (
+    Planner,
+    PrimitiveResult,
+    extraction_problem,
+    grasp_point,
+    sweep_volume,
+    tcp_pose,
+    workspace_cons,
+)
+from jaxrecon.planning.sensing import _done, _reset, go_home, settle
+
+
+@dataclasses.dataclass(frozen=True)
+class RearrangeConfig(GraspConfig):
+    """The pick's distances (:class:`GraspConfig`) and the placement search's bounds."""
+
+    #: Yaw angles (radians, relative to the object's current orientation) of the footprint kernels.
+    yaws: tuple = (0.0, math.pi / 12, -math.pi / 12, math.pi / 6, -math.pi / 6)
+    samples: int = 32  # placements drawn per blocker from the free set
+    ik_tries: int = 8  # of those, at most this many validated by IK (in the order drawn)
+    clearance_m: float = 0.01  # obstacles grown by this much in the collision map
+    wall_margin_m: float = 0.01  # floor border kept clear at the back and side walls
+    goal_seeds: int = 48  # random IK seeds of a placement's family
+
+
+def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block_px: int = 4, lift_m: float = 0.02):
+    """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i``.
+
+    sweep: :func:`primitives.sweep_volume` of ``i`` at rest and lifted by ``lift_m`` (the union).
+    cone: the workspace voxels between the camera and ``i``'s volume: projected into ``block_px``-pixel blocks,
+      a voxel counts if its block holds one of ``i``'s voxels and it is nearer than that block's farthest one.
+    """
+    ws = belief.config.workspace
+    vol = workspace_cons(belief)[i]
+    sweep = sweep_volume(vol) | sweep_volume(vol, math.ceil(lift_m / ws.voxel_m - 1e-9))
+    c = ws.centres_np().reshape(-1, 3)
+    T_cw = np.linalg.inv(np.asarray(camera_T_world_cam, np.float64))
+    pc = c @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = pc[:, 2]
+    ok = z > 1e-3
+    f = 1.0 / np.maximum(z, 1e-3)
+    key = np.floor(pc[:, 0] * f * 160.0 / block_px).astype(np.int64) * 100003 + np.floor(
+        pc[:, 1] * f * 160.0 / block_px
+    ).astype(np.int64)
+    # Neighbouring blocks too: a voxel's projection spans a few pixels.
+    mine = vol.reshape(-1) & ok
+    far: dict = {}
+    for dk in (-100003, 0, 100003):
+        for dj in (-1, 0, 1):
+            for k, d in zip(key[mine] + dk + dj, z[mine]):
+                if d > far.get(k, -1.0):
+                    far[k] = d
+    lim = np.array([far.get(k, -1.0) for k in key])
+    cone = (ok & (z < lim)).reshape(vol.shape) & ~vol
+    return sweep, cone
+
+
+def blockers(belief: Belief, camera_T_world_cam: np.ndarray, i: int) -> tuple[list[int], dict]:
+    """(slots whose conservative volumes meet ``i``'s sweep or vision cone, details)."""
+    sweep, cone = sweep_and_cone(belief, camera_T_world_cam, i)
+    cons_ws = workspace_cons(belief)
+    active = np.asarray(belief.models.label) >= 0
+    hit = [int(j) for j in np.flatnonzero(active) if j != i and np.any(cons_ws[j] & (sweep | cone))]
+    hidden = np.asarray(belief.net_occluded) & sweep & ~cons_ws[i] & ~np.any(cons_ws, axis=0)
+    return hit, {"sweep_voxels": int(sweep.sum()), "cone_voxels": int(cone.sum()), "hidden_in_sweep": int(hidden.sum())}
+
+
+def reachable_placements(
+    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float = 0.0
+) -> np.ndarray:
+    """(K, X, Y) bool: the free placements (reference point on map cell (i, j) at ``cfg.yaws[k]``) of ``slot``
+    whose footprint, pushed along -x out of the shelf, meets no blocked cell on the way.
+
+    The collision map blocks every other object's conservative volume, never-observed-free space, ``avoid``
+    ((X, Y, Z) workspace mask) and the wall margins, grown by ``clearance_m``. Cells in front of the opening
+    count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the assumption of
+    :func:`volumes.floor_cleared` (the planner's ``floor_band_m``)."""
+    ws = belief.config.workspace
+    belief = dataclasses.replace(
+        belief, net_occluded=volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)
+    )
+    cmap = np.asarray(
+        placement.collision_map(
+            belief, int(slot), jnp.asarray(avoid), wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m
+        )
+    )  # fmt: skip
+    kernels = placement.footprints(
+        belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.conservative_in_shelf(belief)
+    )
+    c = (kernels.shape[1] - 1) // 2
+    on_floor = np.asarray(placement.free_placements(cmap, kernels))
+    # 2c + 1 free rows in front of the opening; the push starts at ext row c, the first whose kernel lies wholly
+    # in ext (free_placements counts cells beyond the map as blocked); map row 0 is ext row 2c + 1.
+    ext = np.vstack([np.zeros((2 * c + 1, cmap.shape[1]), bool), cmap])
+    swept = np.logical_and.accumulate(np.asarray(placement.free_placements(ext, kernels))[:, c:], axis=1)
+    return on_floor & swept[:, c + 1 :]
+
+
+def _goal(ctx: Planner, j: int, T_world_grid, T_tcp_grid, cfg: RearrangeConfig) -> PlaceGoal:
+    """The tcp poses of setting ``j`` down with its grid at ``T_world_grid`` and the grasp ``T_tcp_grid``."""
+    T_rest = np.asarray(T_world_grid, np.float64) @ np.linalg.inv(T_tcp_grid)
+    T_lift = T_rest.copy()
+    T_lift[2, 3] += cfg.lift_m
+    T_out = T_lift.copy()
+    T_out[0, 3] -= out_distance(ctx.belief, j, cfg.out_margin_m, T_lift @ T_tcp_grid)
+    T_retreat = T_rest.copy()
+    T_retreat[:3, 3] -= cfg.pregrasp_m * T_rest[:3, 2]
+    return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, None)
+
+
+def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig) -> tuple[PlaceGoal | None, str]:
+    """A placement of ``j`` (not yet picked) validated by IK with the grasp its pick will use, or (None, why)."""
+    b = ctx.belief
+    face = grasp_point(b, j)
+    if face is None:
+        return None, f"object {j} has no observed surface"
+    T_grid = np.asarray(b.models.T_world_grid[j], np.float64)
+    T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid  # the grasp pick() will make
+    with ctx.timed("pose_generation"):
+        free = reachable_placements(b, j, avoid, cfg, ctx.floor_band_m)
+        drawn = placement.sample_placements(
+            jnp.asarray(free), cfg.samples, ctx.split_key(), np.asarray(cfg.yaws), b.config.workspace
+        )
+    if len(drawn) == 0:
+        return None, f"no free placement of object {j} ({int(free.sum())} free cells)"
+    ctx.checker.update(b)
+    for x, y, yaw in drawn[: cfg.ik_tries]:
+        goal = _goal(ctx, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg)
+        q_end = family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, cfg.goal_seeds)
+        if q_end is not None:
+            return dataclasses.replace(goal, q_end=q_end), ""
+    return None, f"none of {min(len(drawn), cfg.ik_tries)} placements of object {j} is reachable by IK"
+
+
+def move_object(ctx: Planner, j: int, goal: PlaceGoal, cfg: RearrangeConfig) -> str:
+    """Pick ``j``, carry it to ``goal`` (its poses re-derived for the grasp actually made) and set it down, then
+    home. "" or why not; a failure while holding puts ``j`` back where it stood."""
+    p, why = pick(ctx, j, cfg)
+    if p is None:
+        return why + settle(ctx)
+    ctx.sense()  # j's old place is in view now
+    goal = dataclasses.replace(_goal(ctx, j, goal.T_world_grid, ctx.T_tcp_grid, cfg), q_end=goal.q_end)
+    why = place(ctx, goal, cfg)
+    if why and ctx.held_slot is not None:
+        why = f"{why}; {recovery_note(put_back(ctx, p, cfg))}"
+    if why:
+        return why + settle(ctx)
+    why = go_home(ctx)
+    ctx.sense()
+    return why
+
+
+def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) -> PrimitiveResult:
+    """Clear object ``i``'s sweep volume and vision cone of other objects (see the module docs).
+
+    "refused" when ``i`` is not a known object or a blocker is not reconstructed (nothing moved); "ok" when no
+    blocker is left; "failed" with the reason otherwise. ``details``: ``blockers`` (at the start), ``moved``
+    (slot -> (x, y, yaw) placement) and the region's sizes.
+    """
+    t0 = time.perf_counter()
+    _reset(ctx)
+    i = int(i)
+    n = ctx.belief.config.n_max
+    if not 0 <= i < n or int(np.asarray(ctx.belief.models.label)[i]) < 0:
+        return _done(ctx, "refused", f"object {i} is not a known object", t0)
+    with ctx.timed("pose_generation"):
+        hit, details = blockers(ctx.belief, ctx.env.camera.T_world_cam, i)
+    details["blockers"] = list(hit)
+    codes = np.asarray(order.status_codes(ctx.belief.status))
+    unrec = [j for j in hit if codes[j] != order.RECONSTRUCTED]
+    if unrec:
+        return _done(ctx, "refused", f"blockers {unrec} of object {i} are not reconstructed", t0, **details)
+    moved: dict = {}
+    details["moved"] = moved
+    for _ in range(len(hit) + 1):  # each round moves one blocker; bounded by the blockers found at the start
+        with ctx.timed("pose_generation"):
+            sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera.T_world_cam, i)
+            now, _ = blockers(ctx.belief, ctx.env.camera.T_world_cam, i)
+        if not now:
+            return _done(ctx, "ok", "" if moved else f"object {i} has no blockers", t0, **details)
+        if any(j in moved for j in now):
+            return _done(ctx, "failed", f"moved blockers {sorted(moved)} still block object {i}", t0, **details)
+        cons_ws = workspace_cons(ctx.belief)
+        front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in now}
+        j = min(now, key=lambda s: front[s])  # front-most first: it may stand in front of another blocker
+        why = extraction_problem(ctx.belief, j, cfg.lift_m)
+        if why:
+            return _done(ctx, "failed", f"blocker {j} cannot be moved now: {why}", t0, **details)
+        goal, why = plan_placement(ctx, j, sweep | cone | cons_ws[i], cfg)
+        if goal is None:
+            return _done(ctx, "failed", why, t0, **details)
+        why = move_object(ctx, j, goal, cfg)
+        if why:
+            return _done(ctx, "failed", f"moving blocker {j}: {why}", t0, still_held=ctx.held_slot is not None,
+                         **details)  # fmt: skip
+        x, y = goal.T_world_grid[:2, 3]
+        yaw = math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0])
+        moved[j] = (float(x), float(y), float(yaw))
+    return _done(ctx, "failed", f"blockers of object {i} remain after {len(hit)} moves", t0, **details)

@@ -1,0 +1,123 @@
+"""rearrange(i) in the sims World: a reconstructed box in front of a taller, partly hidden box is its blocker; it is
+moved to a sampled placement clear of the target's sweep volume and vision cone, with zero ground-truth
+collisions, after which the target has no blocker and is fully revealed."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from jaxrecon.perception import order
+from jaxrecon.planning.primitives import Planner, rearrange, reconstruct
+from jaxrecon.planning.rearrange import RearrangeConfig, blockers, reachable_placements, sweep_and_cone
+from sims.geometry import points_inside
+from sims.instances import Instance, ObjectSpec
+from sims.world import World
+
+FRONT = ObjectSpec("box", (0.06, 0.0, 0.046), 0.0, size=(0.05, 0.05, 0.09))  # slot 0: the blocker
+BEHIND = ObjectSpec("box", (0.26, 0.03, 0.076), 0.0, size=(0.06, 0.06, 0.15))  # slot 1: the target
+
+
+@pytest.fixture(scope="module")
+def scene(paper):
+    instance = Instance(name="blocker", n_objects=2, level=1, objects=(FRONT, BEHIND))
+    world = World(instance, paper.shelf, paper.camera)
+    ctx = Planner.create(world, seed=1, time_limit_s=3.0)
+    yield world, ctx
+    world.close()
+
+
+def codes(ctx) -> np.ndarray:
+    return np.asarray(order.status_codes(ctx.belief.status))
+
+
+def test_a_partly_hidden_target_is_refused_until_its_blocker_is_reconstructed(scene):
+    world, ctx = scene
+    assert codes(ctx)[0] == order.REVEALED and codes(ctx)[1] == order.PARTIAL
+    r = rearrange(ctx, 1)
+    assert r.status == "refused" and "[0]" in r.reason and "not reconstructed" in r.reason, r.reason
+    assert world.audit.motions == 0
+
+
+def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_front(scene):
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning import placement
+
+    _, ctx = scene
+    b = ctx.belief
+    sweep, cone = sweep_and_cone(b, ctx.env.camera.T_world_cam, 1)
+    cfg = RearrangeConfig()
+    free = reachable_placements(b, 0, sweep | cone, cfg, ctx.floor_band_m)
+    assert free.shape == (len(cfg.yaws), *b.config.workspace.shape[:2])
+    assert 0 < free.sum() < free.size
+    # Reference: the kernel placed at every cell from the front row up to the placement covers no blocked cell;
+    # off-map cells count as blocked except in front of the opening (row < 0).
+    cleared = volumes.floor_cleared(b.net_occluded, ctx.floor_band_m, b.config.workspace.voxel_m)
+    cmap = np.asarray(
+        placement.collision_map(
+            dataclasses.replace(b, net_occluded=cleared),
+            0,
+            sweep | cone,
+            wall_margin_m=cfg.wall_margin_m,
+            clearance_m=cfg.clearance_m,
+        )
+    )
+    kernels = np.asarray(placement.footprints(b.models, 0, np.asarray(cfg.yaws), masks=_cons(b)))
+    c = (kernels.shape[1] - 1) // 2
+    X, Y = cmap.shape
+
+    def covers_blocked(k, i, j, final):
+        for a, bb in zip(*np.nonzero(kernels[k])):
+            p, q = i + a - c, j + bb - c
+            if not 0 <= q < Y or p >= X or (p < 0 and final) or (p >= 0 and cmap[p, q]):
+                return True
+        return False
+
+    rng = np.random.default_rng(0)
+    cells = np.argwhere(free)
+    for k, i, j in cells[rng.choice(len(cells), size=min(25, len(cells)), replace=False)]:
+        assert not covers_blocked(k, i, j, True)
+        assert not any(covers_blocked(k, i2, j, False) for i2 in range(-c - 1, i))
+    # No free placement puts the reference point on a column of the avoided region.
+    assert not np.any(free & (sweep | cone).any(axis=2)[None])
+
+
+def _cons(b):
+    from jaxrecon.perception import volumes
+
+    return volumes.conservative_in_shelf(b)
+
+
+def test_rearrange_moves_the_reconstructed_blocker_safely(scene):
+    world, ctx = scene
+    r0 = reconstruct(ctx, 0)
+    assert r0.status == "ok", r0.reason
+    assert world.audit.collisions == []
+    start = world.truth.object_poses()[0].copy()
+    target = world.truth.object_poses()[1].copy()
+    grid_before = np.asarray(ctx.belief.models.T_world_grid[0], np.float64)
+    hit, _ = blockers(ctx.belief, ctx.env.camera.T_world_cam, 1)
+    assert hit == [0]
+    r = rearrange(ctx, 1)
+    assert world.audit.collisions == []
+    assert world.held is None
+    assert r.status == "ok", r.reason
+    assert list(r.details["moved"]) == [0]
+    now = world.truth.object_poses()
+    assert np.linalg.norm(now[0][:2, 3] - start[:2, 3]) > 0.03  # the blocker moved
+    np.testing.assert_allclose(now[1], target, atol=1e-9)  # the target did not
+    # The belief moved the blocker's model with it: the true box sits in its grid as before (within IK error).
+    rel_before = np.linalg.inv(grid_before) @ start
+    rel_after = np.linalg.inv(np.asarray(ctx.belief.models.T_world_grid[0], np.float64)) @ now[0]
+    np.testing.assert_allclose(rel_after, rel_before, atol=3e-3)
+    # The blocker's true box now lies outside the target's sweep and vision cone (the workspace voxels).
+    b = ctx.belief
+    sweep, cone = sweep_and_cone(b, ctx.env.camera.T_world_cam, 1)
+    ws = b.config.workspace
+    centres = ws.centres_np()[sweep | cone]
+    inside = points_inside(world.instance.objects[0], now[0], centres, pad_m=ws.voxel_m / 2)
+    assert not inside.any()
+    assert blockers(b, ctx.env.camera.T_world_cam, 1)[0] == []
+    assert codes(ctx)[1] == order.REVEALED
