@@ -159,3 +159,44 @@ def test_densify_keeps_the_waypoints_and_the_step_bounds(scene):
     np.testing.assert_array_equal(planner.densify(path[:1]), path[:1])
     with pytest.raises(ValueError, match="path"):
         planner.densify(np.zeros((3, 6)))
+
+
+class TwoIslands:
+    """A checker whose free space is two small joint-space boxes around ``a`` and ``b`` (half width ``r`` rad):
+    every path between them leaves free space, so a query between them is impossible."""
+
+    def __init__(self, a, b, r: float = 0.05):
+        self.a, self.b, self.r = np.asarray(a), np.asarray(b), r
+        self.calls = 0
+
+    def _free(self, qs):
+        qs = np.atleast_2d(qs)
+        return np.array([np.max(np.abs(q - self.a)) < self.r or np.max(np.abs(q - self.b)) < self.r for q in qs])
+
+    def is_free_fast(self, q) -> bool:
+        self.calls += 1
+        return bool(self._free(q)[0])
+
+    def check(self, qs):
+        from jaxrecon.planning.collision import CollisionReport
+
+        free = self._free(qs)
+        return CollisionReport(free=free, shelf_or_self=~free, belief=np.zeros_like(free), held=np.zeros_like(free))
+
+
+@pytest.mark.parametrize("limit_s", [0.3, 1.0])
+def test_an_impossible_goal_fails_within_the_time_limit(scene, limit_s):
+    """Start and goal are free but lie in disconnected free components: the planner searches until its time
+    limit, then returns "no_path" (it never hangs and never returns a path through blocked space)."""
+    import time
+
+    world, _, _, kin, _, _, _, q_pre = scene
+    islands = TwoIslands(world.robot.q_home, q_pre)
+    planner = MotionPlanner(world.robot, islands, kin)
+    t0 = time.perf_counter()
+    r = planner.plan(world.robot.q_home, q_pre, time_limit_s=limit_s, seed=3)
+    elapsed = time.perf_counter() - t0
+    assert r.status == "no_path" and r.path is None, (r.status, r.reason)
+    assert islands.calls > 100  # it did search
+    assert elapsed < limit_s + 0.5, elapsed  # the limit bounds the whole call, simplification included
+    assert r.timings_s["total"] <= elapsed

@@ -15,11 +15,14 @@ grid, dilated so that a workspace voxel is marked if its cube may meet a marked 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from jaxrecon.perception import order
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.tsdf import ObjectModels
@@ -152,3 +155,62 @@ def floor_cleared(net_occluded, min_height_m: float, voxel_m: float):
     seen_above = ~net[:, :, k]
     band = jnp.arange(net.shape[2]) < k
     return net & ~(band[None, None, :] & seen_above[:, :, None])
+
+
+def hideable_occluded(belief: Belief, floor_band_m: float = 0.0, shell_m: float = 0.01) -> jax.Array:
+    """(X, Y, Z) bool: the remaining occlusion (:func:`remaining_occluded`) that could still hide an object.
+
+    Removed from it: the floor band under space seen free (:func:`floor_cleared`, an assumption) and a shell of
+    ``shell_m`` along the workspace's six faces (floor, walls, top board, opening). Voxels next to a surface are
+    often never observed free (depth at a grazing angle), but an object at least ``2 * shell_m`` thick that
+    reached into the shell would also fill unseen voxels outside it: an empty result means no object is hidden.
+    """
+    ws = belief.config.workspace
+    net = floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)
+    rem = remaining_occluded(dataclasses.replace(belief, net_occluded=net))
+    k = max(0, int(math.ceil(shell_m / ws.voxel_m - 1e-9)))
+    if k == 0:
+        return rem
+    X, Y, Z = rem.shape
+    inner = jnp.zeros(rem.shape, bool).at[k : X - k, k : Y - k, k : Z - k].set(True)
+    return rem & inner
+
+
+def hideable_occluded_m3(belief: Belief, floor_band_m: float = 0.0, shell_m: float = 0.01) -> float:
+    """Volume of :func:`hideable_occluded`, m^3."""
+    v = belief.config.workspace.voxel_m
+    return float(jnp.count_nonzero(hideable_occluded(belief, floor_band_m, shell_m))) * v**3
+
+
+def behind_observed(belief: Belief, slot: int) -> np.ndarray | None:
+    """(X, Y, Z) bool grid mask of where ``slot``'s object can be under the paper's extraction condition, or None
+    when its grid is not axis-aligned with the world (no cut then).
+
+    ASSUMPTION (the paper's appendix: objects are convex and lie in the sweep of their visible surface along
+    -x): every point of the object has an observed surface point of it in front, along -x. So a grid voxel can
+    hold part of the object only if its (y, z) row (grown by one voxel in y and z) holds an observed (optimistic)
+    voxel at or in front of it, with one voxel of slack at the front. The cut removes the unseen voxels of the
+    object's grid that only other objects' shadows hide (its grid is wider than the object)."""
+    m = belief.models
+    T = np.asarray(m.T_world_grid[slot], np.float64)
+    if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
+        return None
+    opt = np.asarray(optimistic(m))[slot]
+    grown = opt.copy()
+    for axis in (1, 2):
+        grown |= np.roll(opt, 1, axis) | np.roll(opt, -1, axis)  # wrap-around only adds (keeps more)
+    X = opt.shape[0]
+    start = np.where(grown.any(axis=0), np.argmax(grown, axis=0) - 1, X)  # (Y, Z); rows never observed: none
+    return np.arange(X)[:, None, None] >= start[None]
+
+
+def plausible_volumes(belief: Belief) -> np.ndarray:
+    """(n_max, X, Y, Z) grid masks: each revealed or reconstructed object's conservative volume (in the shelf)
+    cut to :func:`behind_observed` (unmoved slots only); the others' conservative volumes unchanged."""
+    cons = np.array(conservative_in_shelf(belief))
+    codes = np.asarray(order.status_codes(belief.status))
+    for s in np.flatnonzero((codes >= order.REVEALED) & ~np.asarray(belief.moved)):
+        keep = behind_observed(belief, int(s))
+        if keep is not None:
+            cons[s] &= keep
+    return cons

@@ -6,8 +6,10 @@ A configuration is in collision if any of these holds (each part reported separa
   alone plus the shelf boxes) reports a robot-shelf or a robot-robot pair closer than ``margin_m``.
   The robot's ``<exclude>`` pairs and MuJoCo's parent-child filter are kept, exactly as in the world.
 * ``belief``: a robot geom comes closer than ``margin_m`` to the belief's obstacles: every workspace
-  voxel never observed free (``net_occluded``) and every object's conservative volume resampled onto
-  the workspace so as to cover it (``volumes.in_workspace(cover=True)``). Voxels are cubes. Every
+  voxel never observed free (``net_occluded``) and every object's conservative volume (revealed and
+  reconstructed objects' cut to where they can be: ``volumes.plausible_volumes``, the paper's extraction
+  condition) resampled onto the workspace so as to cover it (``volumes.in_workspace(cover=True)``). Voxels
+  are cubes. Every
   capsule (cylinders as the capsule of equal radius and length, which encloses them) is sampled along
   its axis at spacing ``s <= SAMPLE_SPACING_M``; a sample is in collision if a lower bound of its
   distance to the obstacle cubes (:mod:`distance`) is below ``radius + margin_m + s / 2``, so the whole
@@ -279,7 +281,9 @@ class BeliefCollisionChecker:
                 raise ShapeError(
                     f"held_exempt: expected a bool {ws.shape} mask, got {held_exempt.dtype} {held_exempt.shape}"
                 )
-        cons = volumes.conservative_in_shelf(belief)
+        # Revealed and reconstructed objects: cut to where they can be (volumes.plausible_volumes, the paper's
+        # extraction condition); unseen space stays an obstacle as never-observed-free space.
+        cons = jnp.asarray(volumes.plausible_volumes(belief))
         cons_ws = np.asarray(volumes.in_workspace(belief.models, cons, ws, cover=True))
         net = np.asarray(volumes.floor_cleared(belief.net_occluded, self.floor_band_m, ws.voxel_m))
         keep = np.ones(n, bool)

@@ -19,6 +19,7 @@ from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.update import grasp_offset
 from jaxrecon.planning.primitives import (
     Planner,
+    dilate_mask,
     grasp_point,
     lift_sweep_problem,
     mark_outside_empty,
@@ -28,6 +29,13 @@ from jaxrecon.planning.primitives import (
     tcp_pose,
     workspace_cons,
 )
+
+#: The held volume's rest-region exemption reaches this many workspace voxels beyond its rest volume. Within it
+#: the held check's clearance (5 mm plus the distance bound's slack, up to about 2 cm) is not applied against
+#: belief obstacles; the space the held volume sweeps there was checked before anything moved, voxel by voxel
+#: (``primitives.extraction_problem``), and the true object moves only through its rest space, the columns above
+#: it and the checked space in front (see :mod:`jaxrecon.planning.primitives`).
+REST_EXEMPT_VOXELS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +191,8 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
     # than assumed_max_depth_m behind its front) are known empty.
     ctx.belief = b_held
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
-    p = Pick(i, approach, lift, executed=[approach[-1:]], rest_ws=workspace_cons(b_held)[i])
+    rest_ws = dilate_mask(workspace_cons(b_held)[i], REST_EXEMPT_VOXELS)
+    p = Pick(i, approach, lift, executed=[approach[-1:]], rest_ws=rest_ws)
 
     def fail(reason: str) -> tuple[None, str]:
         return None, f"{reason}; {recovery_note(put_back(ctx, p, cfg))}"

@@ -74,6 +74,7 @@ class PrimitiveResult:
     timings_s: dict
     motions: int = 0
     details: dict = dataclasses.field(default_factory=dict)
+    calls: dict = dataclasses.field(default_factory=dict)  # calls by phase (the keys of timings_s)
 
     @property
     def ok(self) -> bool:
@@ -106,6 +107,7 @@ class Planner:
     time_limit_s: float = 3.0
     floor_band_m: float = 0.01
     timings_s: dict = dataclasses.field(default_factory=lambda: {k: 0.0 for k in PHASES})
+    calls: dict = dataclasses.field(default_factory=lambda: {k: 0 for k in PHASES})
     motions: int = 0
 
     @staticmethod
@@ -128,6 +130,7 @@ class Planner:
             yield
         finally:
             self.timings_s[phase] = self.timings_s.get(phase, 0.0) + time.perf_counter() - t
+            self.calls[phase] = self.calls.get(phase, 0) + 1
 
     def q(self) -> np.ndarray:
         return np.asarray(self.env.observe().q, np.float64)
@@ -224,9 +227,11 @@ def tcp_pose(p) -> np.ndarray:
     return T
 
 
-def workspace_cons(belief: Belief) -> np.ndarray:
-    """(n_max, X, Y, Z) conservative volumes on the workspace (covering)."""
-    cons = volumes.conservative_in_shelf(belief)
+def workspace_cons(belief: Belief, masks=None) -> np.ndarray:
+    """(n_max, X, Y, Z) the objects' volumes on the workspace (covering): by default
+    :func:`volumes.plausible_volumes` (conservative volumes, those of revealed and reconstructed objects cut to
+    where the object can be under the paper's extraction condition), or the given (n_max, ...) grid ``masks``."""
+    cons = jnp.asarray(volumes.plausible_volumes(belief) if masks is None else masks)
     return np.asarray(volumes.in_workspace(belief.models, cons, belief.config.workspace, cover=True))
 
 
@@ -241,7 +246,7 @@ def _ws_lookup(belief: Belief, mask_ws: np.ndarray, pts: np.ndarray) -> np.ndarr
     return out
 
 
-def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+def dilate_mask(mask: np.ndarray, r: int) -> np.ndarray:
     out = mask.copy()
     for axis in range(3):
         cur = out.copy()
@@ -306,7 +311,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     cons_ws = workspace_cons(belief)
     others = np.delete(cons_ws, slot, axis=0).any(axis=0)
     hidden = np.asarray(belief.net_occluded) & ~cons_ws[slot]
-    bad = _ws_lookup(belief, _dilate(others | hidden, 1), pts)
+    bad = _ws_lookup(belief, dilate_mask(others | hidden, 1), pts)
     if bad.any():
         return f"{int(bad.sum())} of {len(pts)} voxels swept by the lift meet hidden space or another object"
     return ""
@@ -325,7 +330,7 @@ def rest_problem(belief: Belief, slot: int, T_world_grid: np.ndarray, floor_band
     cons_ws = workspace_cons(belief)
     others = np.delete(cons_ws, slot, axis=0).any(axis=0)
     hidden = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~cons_ws[slot]
-    bad = _ws_lookup(belief, _dilate(others | hidden, 1), pts)
+    bad = _ws_lookup(belief, dilate_mask(others | hidden, 1), pts)
     if bad.any():
         return f"{int(bad.sum())} of {len(pts)} voxels at the placement meet hidden space or another object"
     return ""
@@ -335,7 +340,8 @@ def mark_outside_empty(
     belief: Belief, slot: int, front_x: float | None = None, max_depth_m: float | None = None
 ) -> Belief:
     """The belief with ``slot``'s grid voxels outside the workspace (at its current, unmoved pose) observed
-    empty: the object stood inside the shelf (see the module docs). Only for an unmoved slot.
+    empty: the object stood inside the shelf (see the module docs); and those outside :func:`behind_observed`
+    (:func:`volumes.behind_observed`, the paper's extraction condition). Only for an unmoved slot.
 
     PRIOR (an assumption, not an observation): with ``front_x`` (world x of the observed front surface) and
     ``max_depth_m`` given, the grid voxels whose centres lie farther than ``max_depth_m`` behind ``front_x``
@@ -349,6 +355,9 @@ def mark_outside_empty(
     lo = np.asarray(ws.origin_m) - 0.5 * m.grid.voxel_m
     hi = np.asarray(ws.high_m) + 0.5 * m.grid.voxel_m
     outside = ~np.all((c >= lo) & (c <= hi), axis=-1)
+    keep = volumes.behind_observed(belief, slot)
+    if keep is not None:
+        outside |= ~keep
     if front_x is not None and max_depth_m is not None:
         outside |= c[..., 0] > float(front_x) + float(max_depth_m)
     outside = jnp.asarray(outside)

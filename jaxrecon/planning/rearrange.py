@@ -60,7 +60,8 @@ class RearrangeConfig(GraspConfig):
 def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block_px: int = 4, lift_m: float = 0.02):
     """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i``.
 
-    sweep: :func:`primitives.sweep_volume` of ``i`` at rest and lifted by ``lift_m`` (the union).
+    sweep: :func:`primitives.sweep_volume` of ``i``'s plausible volume (:func:`volumes.plausible_volumes`) at
+      rest and lifted by ``lift_m`` (the union).
     cone: the workspace voxels between the camera and ``i``'s volume: projected into ``block_px``-pixel blocks,
       a voxel counts if its block holds one of ``i``'s voxels and it is nearer than that block's farthest one.
     """
@@ -90,7 +91,8 @@ def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block
 
 
 def blockers(belief: Belief, camera_T_world_cam: np.ndarray, i: int) -> tuple[list[int], dict]:
-    """(slots whose conservative volumes meet ``i``'s sweep or vision cone, details)."""
+    """(slots whose volumes meet ``i``'s sweep or vision cone, details). Volumes: :func:`volumes.plausible_volumes`
+    (revealed and reconstructed objects' conservative volumes cut to where the object can be)."""
     sweep, cone = sweep_and_cone(belief, camera_T_world_cam, i)
     cons_ws = workspace_cons(belief)
     active = np.asarray(belief.models.label) >= 0

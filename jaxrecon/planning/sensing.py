@@ -54,11 +54,12 @@ class ReconstructConfig(GraspConfig):
 def _done(ctx: Planner, status: str, reason: str, t0: float, **details) -> PrimitiveResult:
     timings = dict(ctx.timings_s)
     timings["total"] = time.perf_counter() - t0
-    return PrimitiveResult(status, reason, ctx.belief, timings, ctx.motions, details)
+    return PrimitiveResult(status, reason, ctx.belief, timings, ctx.motions, details, dict(ctx.calls))
 
 
 def _reset(ctx: Planner) -> None:
     ctx.timings_s = {k: 0.0 for k in ctx.timings_s}
+    ctx.calls = {k: 0 for k in ctx.calls}
     ctx.motions = 0
 
 

@@ -1,0 +1,117 @@
+"""Algorithm 2 of the paper (monotone): reconstruct the revealed objects one at a time, each after rearranging its
+blockers, until nothing is left hidden.
+
+The revealed queue holds the fully revealed, not yet reconstructed objects in the order they were revealed. The
+head ``i`` is tried: ``rearrange(i)`` (move reconstructed blockers of its sweep volume and vision cone), then
+``reconstruct(i)``. On failure ``i`` goes to the back of the queue and the failure count N_F grows; on success
+N_F is reset. When N_F reaches the queue's length (every remaining candidate failed since the last success) the
+run fails. Perception runs after every action (inside the primitives). The algorithm does not know how many
+objects there are: it succeeds when no known object is unreconstructed and no occluded space that could hide
+an object is left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs
+an object or counts a failure, and a failure streak ends the run.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from jaxrecon.algorithms import TIMING_KEYS, AlgorithmResult
+from jaxrecon.env import Environment
+from jaxrecon.perception import order, volumes
+from jaxrecon.planning.primitives import Planner, PrimitiveResult, rearrange, reconstruct
+
+#: Remaining occlusion (outside the wall shell, m^3) at or under which nothing can hide: less than the interior
+#: (2 x 2 x 7 voxels of 1 cm) of the smallest benchmark object, 4 x 4 x 9 cm.
+HIDDEN_TOL_M3 = 20e-6
+
+
+class Tally:
+    """Timings (s) and calls by trial-record component, summed over primitive results."""
+
+    def __init__(self):
+        self.timings_s = {k: 0.0 for k in TIMING_KEYS}
+        self.calls = {k: 0 for k in TIMING_KEYS}
+        self.actions = 0
+
+    def add(self, r: PrimitiveResult, rearrangement: bool = False) -> None:
+        for k, v in r.timings_s.items():
+            if k in self.timings_s:
+                self.timings_s[k] += float(v)
+                self.calls[k] += int(r.calls.get(k, 0))
+        if rearrangement:
+            self.timings_s["rearrangement"] += float(r.timings_s.get("total", 0.0))
+            self.calls["rearrangement"] += 1
+        self.actions += int(r.motions > 0)
+
+
+def run(
+    env: Environment,
+    *,
+    seed: int = 0,
+    n_objects: int | None = None,
+    deadline_s: float | None = None,
+    log: Callable[[str], None] | None = None,
+    ctx: Planner | None = None,
+) -> AlgorithmResult:
+    """Run Algorithm 2 in ``env`` (see the module docs). ``n_objects`` is ignored (ours does not use it).
+
+    Args:
+      env: the world.
+      seed: seeds the planner's randomness.
+      deadline_s: absolute ``time.perf_counter()`` time after which no new action starts (None: none).
+      log: receives one line per action.
+      ctx: a planning context to use (default: ``Planner.create(env, seed)``, which senses once).
+    """
+    say = log or (lambda line: None)
+    t0 = time.perf_counter()
+    ctx = Planner.create(env, seed=seed) if ctx is None else ctx
+    tally = Tally()
+    tally.timings_s["perception"] += ctx.timings_s.get("perception", 0.0)
+    queue: list[int] = []
+    failures = 0
+    reason = ""
+    # Each pass reconstructs an object or counts a failure; a streak of len(queue) failures ends the run, and
+    # at most n_max objects are ever reconstructed: the loop is bounded by n_max * (n_max + 1) passes.
+    n_max = ctx.belief.config.n_max
+    for _ in range(n_max * (n_max + 1)):
+        codes = np.asarray(order.status_codes(ctx.belief.status))
+        queue = [j for j in queue if codes[j] == order.REVEALED]
+        queue += [int(j) for j in np.flatnonzero(codes == order.REVEALED) if int(j) not in queue]
+        if not queue:
+            break
+        if deadline_s is not None and time.perf_counter() >= deadline_s:
+            reason = "timeout"
+            break
+        i = queue[0]
+        r = rearrange(ctx, i)
+        tally.add(r, rearrangement=True)
+        say(f"rearrange({i}): {r.status}{': ' + r.reason if r.reason else ''} [{r.timings_s['total']:.2f} s]")
+        if r.ok:
+            r = reconstruct(ctx, i)
+            tally.add(r)
+            say(f"reconstruct({i}): {r.status}{': ' + r.reason if r.reason else ''} [{r.timings_s['total']:.2f} s]")
+        if r.ok:
+            failures = 0
+            queue.remove(i)
+        else:
+            failures += 1
+            queue = queue[1:] + [i]
+            if failures >= len(queue):
+                reason = f"every remaining candidate failed since the last success: {queue}; last: {r.reason}"
+                break
+    else:
+        reason = "pass bound reached"
+    b = ctx.belief
+    codes = np.asarray(order.status_codes(b.status))
+    known = np.asarray(b.models.label) >= 0
+    n_rec = int(np.count_nonzero(known & (codes == order.RECONSTRUCTED)))
+    hidden_m3 = volumes.hideable_occluded_m3(b, ctx.floor_band_m)
+    left = [int(j) for j in np.flatnonzero(known & (codes != order.RECONSTRUCTED))]
+    success = not reason and not left and hidden_m3 <= HIDDEN_TOL_M3
+    if not reason and not success:
+        reason = f"nothing left to try: objects {left} not reconstructed, {hidden_m3 * 1e6:.0f} cm^3 still hidden"
+    say(f"done in {time.perf_counter() - t0:.1f} s: {'success' if success else 'failure: ' + reason}")
+    return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason)
