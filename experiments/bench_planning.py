@@ -96,7 +96,7 @@ def bench_planning(instances_path: Path, repeats: int = 20) -> dict:
                 r = kin.ik(T, q_seed=q_home)
                 free = np.zeros(len(T), bool)
                 free[r.ok] = checker.check(r.q[r.ok]).free if r.ok.any() else free[r.ok]
-                ik_ok.append(float(free.mean()))
+                ik_ok.append((float(r.ok.mean()), float(free.mean())))  # (IK accepted, and collision-free)
 
             ik_ms.append(median_ms(ik_batch, repeats=max(3, repeats // 4), warmup=1))
     ok = [s == "ok" for s in statuses]
@@ -118,7 +118,8 @@ def bench_planning(instances_path: Path, repeats: int = 20) -> dict:
             "paper (reported), not measured",
             780.0,
             batch=100,
-            valid_fraction=round(float(np.mean(ik_ok)), 3),
+            valid_fraction=round(float(np.mean([v for _, v in ik_ok])), 3) if ik_ok else 0.0,
+            ik_ok_fraction=round(float(np.mean([o for o, _ in ik_ok])), 3) if ik_ok else 0.0,
             note="batched IK (seed + 10 restarts) and one batched belief collision check",
         ),
     }

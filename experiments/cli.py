@@ -89,6 +89,43 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    """Run (or resume) a sweep of trials into ``--out``."""
+    from experiments.run import run_sweep
+
+    instances = args.instances or str(default_instances())
+    try:
+        summary = run_sweep(
+            args.algorithms.split(","),
+            instances,
+            args.out,
+            select=args.select,
+            trials=args.trials,
+            seed=args.seed,
+            workers=args.workers,
+            ray_address=args.ray,
+            timeout_scale=args.timeout_scale,
+        )
+    except KeyboardInterrupt:
+        print(f"jaxrecon: interrupted; finished trials are kept in {args.out} (rerun to resume)", file=sys.stderr)
+        return 130
+    print(
+        f"{summary['ran']} trials run ({summary['succeeded']} succeeded), {summary['skipped']} of "
+        f"{summary['planned']} already in {summary['trials_file']}"
+    )
+    return 0
+
+
+def cmd_report(args) -> int:
+    """Table 1, Fig. 5 and the latency table from a sweep's trials."""
+    from experiments.report import write_report
+
+    paths = write_report(args.dir, args.out)
+    for name, path in paths.items():
+        print(f"  wrote {name}: {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxrecon", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -115,6 +152,23 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--repeats", type=int, default=50)
     bench.add_argument("--instances", default=None, help="instance file (default: the paper's)")
     bench.set_defaults(func=cmd_bench)
+
+    run = sub.add_parser("run", help="run (or resume) trials: algorithms x instances x seeds, under the timeouts")
+    run.add_argument("--algorithms", required=True, help="comma-separated: ours, random, greedy or module:function")
+    run.add_argument("--instances", default=None, help="instance file or generated:SEED (default: the paper's)")
+    run.add_argument("--select", default=None, help="comma-separated instance names (5-1-1) or scenarios (5-1)")
+    run.add_argument("--trials", type=int, default=1, help="trials per algorithm and instance (default 1)")
+    run.add_argument("--seed", type=int, default=0, help="seed of trial 0; trial k has seed + k (default 0)")
+    run.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    run.add_argument("--ray", default=None, metavar="ADDRESS", help="run on the Ray cluster at ADDRESS instead")
+    run.add_argument("--out", required=True, help="output folder (trials.jsonl, sweep.json, logs/)")
+    run.add_argument("--timeout-scale", type=float, default=1.0, help="multiplies the paper's timeouts (default 1)")
+    run.set_defaults(func=cmd_run)
+
+    report = sub.add_parser("report", help="Table 1, Fig. 5 and the latency table from a sweep's trials")
+    report.add_argument("dir", help="a sweep's output folder (holding trials.jsonl)")
+    report.add_argument("--out", default=None, help="where to write the report (default: DIR)")
+    report.set_defaults(func=cmd_report)
     return p
 
 

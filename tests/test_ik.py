@@ -5,8 +5,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+import torch
 
 from jaxrecon.env import RobotInfo
+from jaxrecon.planning import kinematics
 from jaxrecon.planning.kinematics import POS_TOL_M, ROT_TOL_RAD, IKResult, RobotKinematics
 from sims.scene import RobotPlacement
 from sims.world import World
@@ -147,3 +149,46 @@ def test_empty_batch(kin):
 def test_bad_arguments_raise_value_errors_naming_them(kin, call, name):
     with pytest.raises(ValueError, match=name):
         call(kin)
+
+
+@pytest.fixture
+def crippled_first_pass(monkeypatch):
+    """First-pass solver options that leave (almost) every target unsolved: all of them go to the fallback."""
+    monkeypatch.setattr(kinematics, "SOLVER_OPTIONS", {**kinematics.SOLVER_OPTIONS, "lm_damping": 1e4})
+
+
+def test_fallback_pass_solves_what_the_first_pass_leaves(robot, kin, crippled_first_pass, monkeypatch):
+    T = shelf_targets(30, seed=4)
+    res = kin.ik(T, robot.q_home, restarts=10)
+    assert res.ok.mean() >= 0.97, res.ok.mean()
+    check_solutions(robot, res, T)
+    p = T[:8, :3, 3]
+    axis_res = kin.ik_axis(p, INTO_SHELF, robot.q_home)
+    assert axis_res.ok.all()
+    Tm = mujoco_tcp(robot, axis_res.q)
+    assert np.all(np.linalg.norm(Tm[:, :3, 3] - p, axis=1) <= POS_TOL_M + 1e-6)
+    monkeypatch.setattr(kinematics, "FALLBACK_OPTIONS", None)  # the first pass alone does fail
+    assert kin.ik(T, robot.q_home, restarts=10).ok.mean() < 0.5
+    assert kin.ik_axis(p, INTO_SHELF, robot.q_home).ok.mean() < 0.5
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_two_passes_solve_every_target_the_robust_options_alone_solve(robot, kin, monkeypatch, seed):
+    """The fast first pass plus the fallback solve at least the targets that pytorch-kinematics' robust
+    options (the fallback's, run on every target) solve, on fixed target and restart sets."""
+    T = shelf_targets(60, seed=seed)
+    two = kin.ik(T, robot.q_home, restarts=3, rng_seed=seed)
+    monkeypatch.setattr(kinematics, "SOLVER_OPTIONS", kinematics.FALLBACK_OPTIONS)
+    monkeypatch.setattr(kinematics, "FALLBACK_OPTIONS", None)
+    one = kin.ik(T, robot.q_home, restarts=3, rng_seed=seed)
+    assert np.all(two.ok[one.ok]), np.flatnonzero(one.ok & ~two.ok)
+    check_solutions(robot, two, T)
+
+
+def test_float64_solver_agrees(robot):
+    kin64 = RobotKinematics(robot, solver_dtype=torch.float64)
+    assert kin64._solver_chain is kin64.chain
+    T = shelf_targets(40, seed=5)
+    res = kin64.ik(T, robot.q_home)
+    assert res.ok.mean() >= 0.97, res.ok.mean()
+    check_solutions(robot, res, T)

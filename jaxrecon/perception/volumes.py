@@ -196,12 +196,25 @@ def behind_observed(belief: Belief, slot: int) -> np.ndarray | None:
     if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
         return None
     opt = np.asarray(optimistic(m))[slot]
+    return np.arange(opt.shape[0])[:, None, None] >= _front_index(opt)[None]
+
+
+def _front_index(opt: np.ndarray) -> np.ndarray:
+    """(Y, Z) int: per grid row, one voxel in front of its first observed voxel (rows grown by one in y and z);
+    X for rows never observed."""
     grown = opt.copy()
     for axis in (1, 2):
         grown |= np.roll(opt, 1, axis) | np.roll(opt, -1, axis)  # wrap-around only adds (keeps more)
-    X = opt.shape[0]
-    start = np.where(grown.any(axis=0), np.argmax(grown, axis=0) - 1, X)  # (Y, Z); rows never observed: none
-    return np.arange(X)[:, None, None] >= start[None]
+    return np.where(grown.any(axis=0), np.argmax(grown, axis=0) - 1, opt.shape[0])
+
+
+def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
+    """(Y, Z) int grid x index from which :func:`behind_observed` keeps each row (X: none), or None when the
+    slot's grid is not axis-aligned with the world."""
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
+        return None
+    return _front_index(np.asarray(optimistic(belief.models))[slot])
 
 
 def plausible_volumes(belief: Belief) -> np.ndarray:

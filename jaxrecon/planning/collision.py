@@ -52,9 +52,12 @@ import numpy as np
 from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
 from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
+from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning import collision_np, distance
 from jaxrecon.planning.collision_np import FAST_SLACK_M  # noqa: F401 (re-exported)
 
+#: The held object's obstacle field is built on workspace voxels split this many times per axis (same cubes).
+HELD_FIELD_REFINE = 2
 #: Largest spacing of the samples along a robot capsule's axis, metres (half a 1 cm voxel).
 SAMPLE_SPACING_M = 0.005
 CUP_GEOM, SHAFT_GEOM, TCP_SITE = "tool_cup", "tool_shaft", "tcp"
@@ -255,6 +258,7 @@ class BeliefCollisionChecker:
         held_slot: int | None = None,
         T_tcp_grid=None,
         held_exempt=None,
+        held_ignore_boxes=(),
     ):
         """Rebuild the obstacle fields from a belief (once per belief). See the module docs.
 
@@ -265,6 +269,8 @@ class BeliefCollisionChecker:
           held_exempt: optional (X, Y, Z) bool workspace mask (only with ``held_slot``): belief obstacles inside
             it are not obstacles for the held object (the robot is still checked against them). The planner
             passes the held object's conservative volume at rest, for the lift and the extraction only.
+          held_ignore_boxes: indices of shelf boxes (``ShelfGeometry.boxes``) not checked against the held object
+            (only with ``held_slot``): the planner passes the boxes a lift or a pull along -x cannot approach.
         """
         n = belief.config.n_max
         for name, s in (("ignore_slot", ignore_slot), ("held_slot", held_slot)):
@@ -297,9 +303,24 @@ class BeliefCollisionChecker:
         cap = self._max_clear + 2 * math.sqrt(3) * ws.voxel_m
         target = cons_ws[int(ignore_slot)] if ignore_slot is not None else np.zeros_like(net)
         self._full = distance.build(net | others | target, ws, pad, cap)
-        self._held_field = self._full
-        if held_exempt is not None:
-            self._held_field = distance.build((net | others | target) & ~held_exempt, ws, pad, cap)
+        self._held_field = None
+        ignore = sorted({int(k) for k in held_ignore_boxes})
+        if ignore and held_slot is None:
+            raise ShapeError("held_ignore_boxes: only with held_slot")
+        if any(not 0 <= k < len(self._boxes_np) for k in ignore):
+            raise ShapeError(f"held_ignore_boxes: {ignore} are not all shelf box indices (< {len(self._boxes_np)})")
+        keep_boxes = [k for k in range(len(self._boxes_np)) if k not in ignore]
+        self._held_boxes_np = self._boxes_np[keep_boxes]
+        self._held_boxes = jax.device_put(self._held_boxes_np.astype(np.float32))
+        if held_slot is not None:  # at half the workspace voxel: the held check's distance bound is twice as tight
+            held_obstacles = (net | others | target) & (True if held_exempt is None else ~held_exempt)
+            fine = VoxelGrid(
+                ws.origin_m, ws.voxel_m / HELD_FIELD_REFINE, tuple(n * HELD_FIELD_REFINE for n in ws.shape)
+            )
+            up = held_obstacles
+            for axis in range(3):
+                up = np.repeat(up, HELD_FIELD_REFINE, axis=axis)
+            self._held_field = distance.build(up, fine, HELD_FIELD_REFINE * pad, cap)
         self._cap_m = cap
         self._zone_field = self._full
         if ignore_slot is not None:
@@ -388,7 +409,7 @@ class BeliefCollisionChecker:
                 T = _f32(T_tcp[i : i + n], P)
                 for pts, valid in chunks:
                     args = (pts, valid, T, gpos_j, gaxis_j, self._seg_z, self._seg_r_j, clear)
-                    held_hit[i : i + n] |= np.asarray(self._held_kernel(self._held_field, self._boxes, *args))[:n]
+                    held_hit[i : i + n] |= np.asarray(self._held_kernel(self._held_field, self._held_boxes, *args))[:n]
         free = ~(shelf_self | belief_hit | held_hit)
         return CollisionReport(free=free, shelf_or_self=shelf_self, belief=belief_hit, held=held_hit)
 
@@ -434,9 +455,16 @@ class BeliefCollisionChecker:
         held = None
         if self._held is not None:
             pts, _, clear, _ = self._held
-            held_field = full if self._held_field is self._full else collision_np.NpField.of(self._held_field)
+            held_field = collision_np.NpField.of(self._held_field)
             held = collision_np.HeldObject(
-                pts, clear, held_field, self._boxes_np, np.asarray(self._seg_r), self._rigid, self._seg_tcp, self._cap_m
+                pts,
+                clear,
+                held_field,
+                self._held_boxes_np,
+                np.asarray(self._seg_r),
+                self._rigid,
+                self._seg_tcp,
+                self._cap_m,
             )
         return samples, held
 

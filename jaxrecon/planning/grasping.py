@@ -19,7 +19,7 @@ from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.update import grasp_offset
 from jaxrecon.planning.primitives import (
     Planner,
-    dilate_mask,
+    extraction_problem,
     grasp_point,
     lift_sweep_problem,
     mark_outside_empty,
@@ -27,15 +27,7 @@ from jaxrecon.planning.primitives import (
     set_grid_pose,
     slot_points,
     tcp_pose,
-    workspace_cons,
 )
-
-#: The held volume's rest-region exemption reaches this many workspace voxels beyond its rest volume. Within it
-#: the held check's clearance (5 mm plus the distance bound's slack, up to about 2 cm) is not applied against
-#: belief obstacles; the space the held volume sweeps there was checked before anything moved, voxel by voxel
-#: (``primitives.extraction_problem``), and the true object moves only through its rest space, the columns above
-#: it and the checked space in front (see :mod:`jaxrecon.planning.primitives`).
-REST_EXEMPT_VOXELS = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,8 +54,11 @@ class Pick:
       approach: pre-grasp -> touch; lift: touch -> lifted; extract: lifted -> out of the shelf.
       executed: the segments executed so far after the attach, in order (``[touch]``, then lift, extract).
       q_out: the configuration after the extraction (None until it is executed).
-      rest_ws: (X, Y, Z) bool workspace mask of its conservative volume at rest (when grasped): the held volume's
-        exemption along the lift, the extraction and their reverses (see :mod:`jaxrecon.planning.primitives`).
+      ignore_boxes: shelf boxes the lift and the pull cannot approach (:func:`receding_boxes`), not checked against
+        the held object on those lines.
+      rest_ws: (X, Y, Z) bool workspace mask exempted for the held volume along the lift, the extraction and their
+        reverses: all of it (their sweep was checked by ``primitives.extraction_problem``; see
+        :mod:`jaxrecon.planning.primitives`).
     """
 
     slot: int
@@ -73,6 +68,7 @@ class Pick:
     executed: list = dataclasses.field(default_factory=list)
     q_out: np.ndarray | None = None
     rest_ws: np.ndarray | None = None
+    ignore_boxes: tuple = ()
 
     @property
     def q_touch(self) -> np.ndarray:
@@ -161,6 +157,9 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
     b_held = mark_outside_empty(b, i, face[0], cfg.assumed_max_depth_m)
     T_out = T_lift.copy()
     T_out[0, 3] -= out_distance(b_held, i, cfg.out_margin_m)
+    why = extraction_problem(b_held, i, cfg.lift_m, ctx.floor_band_m)
+    if why:
+        return None, why
     ctx.checker.update(b)
     q_pre = family(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds)
     if q_pre is None:
@@ -191,15 +190,19 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
     # than assumed_max_depth_m behind its front) are known empty.
     ctx.belief = b_held
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
-    rest_ws = dilate_mask(workspace_cons(b_held)[i], REST_EXEMPT_VOXELS)
-    p = Pick(i, approach, lift, executed=[approach[-1:]], rest_ws=rest_ws)
+    held_pts = slot_points(b_held, i, volumes.plausible_volumes(b_held)[i])
+    ignore = receding_boxes(np.asarray(ctx.env.shelf.boxes), held_pts.min(0), held_pts.max(0), cfg.lift_m)
+    p = Pick(i, approach, lift, executed=[approach[-1:]], rest_ws=np.ones(b.config.workspace.shape, bool),
+             ignore_boxes=ignore)  # fmt: skip
 
     def fail(reason: str) -> tuple[None, str]:
         return None, f"{reason}; {recovery_note(put_back(ctx, p, cfg))}"
 
     if fail_after_attach:
         return fail("injected failure after the attach")
-    ctx.checker.update(b_held, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws)
+    ctx.checker.update(
+        b_held, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws, held_ignore_boxes=p.ignore_boxes
+    )
     if not ctx.checker.check(lift[-1:]).free[0]:
         return fail("the held object is not free at the lifted pose")
     p.executed = [lift]
@@ -216,6 +219,22 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
         return fail(why)
     p.q_out = extract[-1]
     return p, ""
+
+
+def receding_boxes(boxes: np.ndarray, lo: np.ndarray, hi: np.ndarray, lift_m: float) -> tuple[int, ...]:
+    """Indices of the axis-aligned shelf boxes (K, 2, 3) that lifting a volume with bounding box ``lo``-``hi``
+    (world, metres) by ``lift_m`` and then pulling it along -x cannot bring closer to any of its points: boxes
+    wholly below it; boxes wholly behind it (+x) or beside it (y) that span its height range and the lift (and,
+    beside it, reach at least as deep as it). The distance to such a box only stays or grows on these lines."""
+    out = []
+    for k, (blo, bhi) in enumerate(np.asarray(boxes, np.float64).reshape(-1, 2, 3)):
+        spans_z = blo[2] <= lo[2] and bhi[2] >= hi[2] + lift_m
+        below = bhi[2] <= lo[2]
+        behind = blo[0] >= hi[0] and spans_z
+        beside = (bhi[1] <= lo[1] or blo[1] >= hi[1]) and spans_z and bhi[0] >= hi[0]
+        if below or behind or beside:
+            out.append(k)
+    return tuple(out)
 
 
 def recovery_note(problem: str) -> str:
@@ -235,7 +254,9 @@ def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
             why = _plan_and_go(ctx, p.q_out, "back to the post-extraction pose", f"return {i}")
             if why:
                 return why + " (object still held)"
-    ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws)
+    ctx.checker.update(
+        ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws, held_ignore_boxes=p.ignore_boxes
+    )
     for seg in p.executed[:0:-1]:
         back = seg[::-1]
         back = back[int(np.argmin(np.max(np.abs(back - ctx.q()), axis=1))) :]

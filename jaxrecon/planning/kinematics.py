@@ -6,7 +6,11 @@ pytorch-kinematics serial chain is expressed in its root's frame, so the base po
 WORLD (= shelf) frame. Metres and radians; configurations are (B, dof) in ``RobotInfo.joint_names`` order.
 
 IK is damped least squares (:class:`pytorch_kinematics.PseudoInverseIK`) batched over targets and
-restarts; restarts are drawn from a local ``numpy`` generator, so results depend on ``rng_seed`` only.
+restarts; restarts are drawn from a local ``numpy`` generator, so results depend on ``rng_seed`` only. All
+attempts run in one batch with fast options (:data:`SOLVER_OPTIONS`); the targets none of whose attempts is
+accepted are solved again from the same starts with pytorch-kinematics' more robust defaults
+(:data:`FALLBACK_OPTIONS`). The solver iterates in ``solver_dtype`` (float32 by default, ~10% cheaper per
+iteration); acceptance is always checked with FK in ``dtype`` (float64 by default).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING
 
 import mujoco
@@ -37,10 +41,28 @@ BASE_BODY = "link0"
 #: Acceptance tolerances of an IK solution: position (metres) and rotation (radians).
 POS_TOL_M = 1e-3
 ROT_TOL_RAD = float(np.deg2rad(1.0))
-#: Options of :class:`pytorch_kinematics.PseudoInverseIK` (tuned for speed on the shelf targets).
+#: Options of :class:`pytorch_kinematics.PseudoInverseIK`, tuned on the shelf targets of
+#: ``experiments/bench_planning.py`` (100 targets, seed + 10 restarts): a lighter Levenberg-Marquardt damping
+#: (0.03 instead of pytorch-kinematics' 0.1) converges more restarts in fewer iterations, so the batch stops
+#: earlier and the nearest-to-seed choice has more accepted attempts to pick from, and no clamped refinement
+#: iterations after the wrapping/clamping onto the limits (5 cost ~30% of the solve); without refinement that
+#: wrapping/clamping is done here (:meth:`RobotKinematics._solve`), saving the solver's re-evaluation of the
+#: clamped attempts, which our FK check repeats anyway. Both make a few more attempts end outside the limits or
+#: tolerances: :data:`FALLBACK_OPTIONS` re-solves the targets left unsolved.
 SOLVER_OPTIONS: dict = dict(
+    early_stopping_any_converged=True,
+    early_stopping_no_improvement=None,
+    enforce_joint_limits=False,
+    lm_damping=0.03,
+)
+#: Options of the second pass, run only on the targets none of whose first-pass attempts was accepted, from
+#: the same starts: pytorch-kinematics' default damping and five refinement iterations, slower but more robust
+#: where the light damping steps out of the joint limits (None: no second pass).
+FALLBACK_OPTIONS: dict | None = dict(
     early_stopping_any_converged=True, early_stopping_no_improvement=None, num_limit_refinement_iterations=5
 )
+#: The solver's own convergence tolerances as a fraction of the acceptance tolerances.
+SOLVER_TOL_FRACTION = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +121,10 @@ class RobotKinematics:
     Args:
       robot: the robot; its ``mjcf`` must contain body ``link0`` and site ``tcp``, and link0's placement
         must equal ``robot.T_world_base``.
-      dtype: torch dtype of the computations (float64 recommended for 1e-5 agreement with MuJoCo).
+      dtype: torch dtype of FK and of the IK acceptance check (float64 recommended for 1e-5 agreement with
+        MuJoCo).
+      solver_dtype: torch dtype of the IK solver's iterations (its solutions are then verified by FK in
+        ``dtype``); float32 is enough for the solver's 0.1 mm / 0.1 degree convergence and cheaper.
       num_threads: torch CPU threads during each call (torch's setting is process-wide: it is set on entry
         and restored on exit; None leaves it alone). One thread is fastest for these small batched kernels,
         and several threads slow down badly on a loaded machine.
@@ -108,12 +133,24 @@ class RobotKinematics:
       ValueError: the MJCF's joints or base pose disagree with ``robot``.
     """
 
-    def __init__(self, robot: RobotInfo, dtype: torch.dtype = torch.float64, num_threads: int | None = 1):
+    def __init__(
+        self,
+        robot: RobotInfo,
+        dtype: torch.dtype = torch.float64,
+        num_threads: int | None = 1,
+        solver_dtype: torch.dtype = torch.float32,
+    ):
         self.robot = robot
         self.dtype = dtype
+        self.solver_dtype = solver_dtype
         self.num_threads = num_threads
-        chain = pk.build_chain_from_mjcf(robot.mjcf, body=BASE_BODY)
-        self.chain = pk.SerialChain(chain, TCP_SITE).to(dtype=dtype)
+        self.chain = pk.SerialChain(pk.build_chain_from_mjcf(robot.mjcf, body=BASE_BODY), TCP_SITE).to(dtype=dtype)
+        # ``to`` converts in place: the solver gets its own chain unless the dtypes agree.
+        self._solver_chain = (
+            self.chain
+            if solver_dtype == dtype
+            else pk.SerialChain(pk.build_chain_from_mjcf(robot.mjcf, body=BASE_BODY), TCP_SITE).to(dtype=solver_dtype)
+        )
         names = tuple(self.chain.get_joint_parameter_names())
         if names != tuple(robot.joint_names):
             raise ValueError(f"robot: MJCF chain joints {names} differ from joint_names {robot.joint_names}")
@@ -130,7 +167,8 @@ class RobotKinematics:
         self.q_low = np.asarray(robot.q_low, dtype=np.float64)
         self.q_high = np.asarray(robot.q_high, dtype=np.float64)
         self.dof = len(names)
-        self._limits = torch.tensor(np.stack([self.q_low, self.q_high], 1), dtype=dtype)
+        self._revolute = np.array([j.joint_type == "revolute" for j in self.chain.get_joints()])
+        self._limits = torch.tensor(np.stack([self.q_low, self.q_high], 1), dtype=solver_dtype)
 
     @functools.cached_property
     def lines(self) -> LineTracker:
@@ -189,9 +227,14 @@ class RobotKinematics:
             raise ShapeError("T_world_tcp_targets: rotation blocks must be proper rotation matrices")
         n = T.shape[0]
         seeds = self._seeds(q_seed, n)
-        q, T_all = self._attempts(T, seeds, restarts, max_iterations, rng_seed, pos_tol_m, rot_tol_rad)
-        pos_err = np.linalg.norm(T_all[..., :3, 3] - T[:, None, :3, 3], axis=-1)
-        rot_err = rotation_angle(T_all[..., :3, :3], T[:, None, :3, :3])
+
+        def errors(T_all: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            pos_err = np.linalg.norm(T_all[..., :3, 3] - T[rows, None, :3, 3], axis=-1)
+            return pos_err, rotation_angle(T_all[..., :3, :3], T[rows, None, :3, :3])
+
+        q, pos_err, rot_err = self._attempts(
+            T, seeds, restarts, max_iterations, rng_seed, pos_tol_m, rot_tol_rad, errors
+        )
         return self._choose(q, pos_err, rot_err, seeds, pos_tol_m, rot_tol_rad)
 
     def ik_axis(
@@ -237,12 +280,14 @@ class RobotKinematics:
         T[..., :3, :3] = axis_frames(a, rolls)
         T[..., :3, 3] = p[:, None]
         seeds_r = None if seeds is None else np.repeat(seeds, rolls, axis=0)
-        q, T_all = self._attempts(
-            T.reshape(-1, 4, 4), seeds_r, restarts, max_iterations, rng_seed, pos_tol_m, rot_tol_rad
+
+        def errors(T_all: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            pos_err = np.linalg.norm(T_all[..., :3, 3] - p[rows, None], axis=-1)
+            return pos_err, np.arccos(np.clip(np.einsum("nmi,ni->nm", T_all[..., :3, 2], a[rows]), -1.0, 1.0))
+
+        q, pos_err, axis_err = self._attempts(  # the attempts of all rolls of a position together
+            T.reshape(-1, 4, 4), seeds_r, restarts, max_iterations, rng_seed, pos_tol_m, rot_tol_rad, errors, rolls
         )
-        q, T_all = q.reshape(n, -1, self.dof), T_all.reshape(n, -1, 4, 4)  # attempts of all rolls together
-        pos_err = np.linalg.norm(T_all[..., :3, 3] - p[:, None], axis=-1)
-        axis_err = np.arccos(np.clip(np.einsum("nmi,ni->nm", T_all[..., :3, 2], a), -1.0, 1.0))
         return self._choose(q, pos_err, axis_err, seeds, pos_tol_m, rot_tol_rad)
 
     def _attempts(
@@ -254,10 +299,19 @@ class RobotKinematics:
         rng_seed: int,
         pos_tol: float,
         rot_tol: float,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Solver outputs (N, M, dof) within the limits and their FK poses (N, M, 4, 4) for targets (N, 4, 4).
+        errors: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+        group: int = 1,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Attempts at targets ``T_world`` (G * group, 4, 4), in groups of ``group`` consecutive targets.
 
-        Attempt 0 starts at the seed (if any), the others uniformly within the joint limits.
+        Attempt 0 of each target starts at the seed (if any), the others uniformly within the joint limits.
+        ``errors(T_all, rows)`` gives the (position, rotation) errors (k, A) of the FK poses ``T_all``
+        (k, A, 4, 4) of the attempts of groups ``rows`` (k,). Groups with no accepted attempt (within the
+        tolerances and limits) are solved again from the same starts with :data:`FALLBACK_OPTIONS`, their
+        attempts appended (the other groups' first-pass attempts are repeated in their place).
+
+        Returns:
+          Solver outputs (G, A, dof) within the limits and their errors (G, A), (G, A).
         """
         if restarts < 0 or iters < 1 or (restarts == 0 and seeds is None):
             raise ValueError(f"restarts, max_iterations: need >= 1 attempt and iteration, got {restarts}, {iters}")
@@ -268,26 +322,60 @@ class RobotKinematics:
         starts = rng.uniform(self.q_low, self.q_high, size=(n, restarts, self.dof))
         if seeds is not None:
             starts = np.concatenate([seeds[:, None], starts], axis=1)
-        m = starts.shape[1]
+        g = n // group
         if n == 0:
-            return starts, np.zeros((0, m, 4, 4))
+            a = group * starts.shape[1]
+            return np.zeros((0, a, self.dof)), np.zeros((0, a)), np.zeros((0, a))
+        q, T_all = self._solve(T_world, starts, iters, pos_tol, rot_tol, SOLVER_OPTIONS)
+        q, T_all = q.reshape(g, -1, self.dof), T_all.reshape(g, -1, 4, 4)
+        pos_err, rot_err = errors(T_all, np.arange(g))
+        failed = np.flatnonzero(~self._accepted(q, pos_err, rot_err, pos_tol, rot_tol).any(1))
+        if FALLBACK_OPTIONS is None or len(failed) == 0:
+            return q, pos_err, rot_err
+        rows = (failed[:, None] * group + np.arange(group)).ravel()
+        q2, T2 = self._solve(T_world[rows], starts[rows], iters, pos_tol, rot_tol, FALLBACK_OPTIONS)
+        q2, T2 = q2.reshape(len(failed), -1, self.dof), T2.reshape(len(failed), -1, 4, 4)
+        pos2, rot2 = errors(T2, failed)
+        q, pos_err, rot_err = (np.concatenate([x, x], axis=1) for x in (q, pos_err, rot_err))
+        a = q2.shape[1]
+        q[failed, a:], pos_err[failed, a:], rot_err[failed, a:] = q2, pos2, rot2
+        return q, pos_err, rot_err
+
+    def _solve(
+        self, T_world: np.ndarray, starts: np.ndarray, iters: int, pos_tol: float, rot_tol: float, options: dict
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Solver outputs (N, M, dof) within the limits and their FK poses (N, M, 4, 4) for targets (N, 4, 4)
+        from starts (N, M, dof), with the :class:`pytorch_kinematics.PseudoInverseIK` ``options``."""
+        n, m = starts.shape[:2]
+        dt = self.solver_dtype
         with self._threads():
             solver = pk.PseudoInverseIK(
-                self.chain,
-                pos_tolerance=pos_tol / 10.0,
-                rot_tolerance=rot_tol / 10.0,
-                retry_configs=torch.as_tensor(starts[0], dtype=self.dtype),
+                self._solver_chain,
+                pos_tolerance=pos_tol * SOLVER_TOL_FRACTION,
+                rot_tolerance=rot_tol * SOLVER_TOL_FRACTION,
+                retry_configs=torch.as_tensor(starts[0], dtype=dt),
                 joint_limits=self._limits,
                 max_iterations=iters,
-                **SOLVER_OPTIONS,
+                **options,
             )
-            solver.initial_config = torch.as_tensor(starts, dtype=self.dtype)  # per-target starts (N, M, dof)
-            T_base = torch.as_tensor(self.T_base_world @ T_world, dtype=self.dtype)
-            sol = solver.solve(pk.Transform3d(matrix=T_base, dtype=self.dtype))
+            solver.initial_config = torch.as_tensor(starts, dtype=dt)  # per-target starts (N, M, dof)
+            T_base = torch.as_tensor(self.T_base_world @ T_world, dtype=dt)
+            sol = solver.solve(pk.Transform3d(matrix=T_base, dtype=dt))
         q = sol.solutions.detach().numpy().astype(np.float64).reshape(n, m, self.dof)
-        # The chain's limits are float32-rounded (~1e-7 rad off): clip onto ours, then verify with FK.
+        # As the solver's limit enforcement (if on, this is a no-op after it): shift revolute joints by 2 pi
+        # multiples nearest the middle of their limits (FK unchanged; never moves a joint out of its limits), then
+        # clip onto the limits (the chain's are float32-rounded, ~1e-7 rad off ours), and verify with FK in dtype.
+        mid = (self.q_low + self.q_high) / 2.0
+        q = np.where(self._revolute, q + 2.0 * np.pi * np.round((mid - q) / (2.0 * np.pi)), q)
         q = np.clip(q, self.q_low, self.q_high)
         return q, self.fk(q.reshape(-1, self.dof)).reshape(n, m, 4, 4)
+
+    def _accepted(
+        self, q: np.ndarray, pos_err: np.ndarray, rot_err: np.ndarray, pos_tol: float, rot_tol: float
+    ) -> np.ndarray:
+        """(N, M) attempts within the tolerances and the joint limits."""
+        in_limits = np.all((q >= self.q_low) & (q <= self.q_high), axis=-1)
+        return (pos_err <= pos_tol) & (rot_err <= rot_tol) & in_limits
 
     @contextlib.contextmanager
     def _threads(self) -> Iterator[None]:
@@ -311,8 +399,7 @@ class RobotKinematics:
     ) -> IKResult:
         """Per target (axis 0) the accepted attempt (axis 1) nearest to the seed or home, else the best one."""
         ref = np.broadcast_to(self.robot.q_home, (q.shape[0], self.dof)) if seeds is None else seeds
-        in_limits = np.all((q >= self.q_low) & (q <= self.q_high), axis=-1)
-        good = (pos_err <= pos_tol) & (rot_err <= rot_tol) & in_limits
+        good = self._accepted(q, pos_err, rot_err, pos_tol, rot_tol)
         if q.shape[0] == 0:
             return IKResult(np.zeros((0, self.dof)), np.zeros(0, bool), np.zeros(0), np.zeros(0))
         dist = np.linalg.norm(q - ref[:, None], axis=-1)

@@ -16,13 +16,14 @@ never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is 
   by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
   pose by the held check, and (c) :func:`lift_sweep_problem` (objects do not stack: nothing may be seen above
   the observed top).
-* Rest-region exemption (the paper's extraction condition: objects are convex and lie in the sweep of their
-  visible surface along -x): along the lift and the extraction, and their reverses when putting back, the held
-  object's true body moves only through its own rest space, the columns above its true footprint (no other object
-  there: objects do not stack) and the space in front of its visible front, which is checked. So for these lines
-  only, the held volume is not checked against belief obstacles inside its conservative volume at rest (other
-  objects' conservative volumes may overlap it where both are unseen: the shadow behind the object); the robot
-  itself is checked against everything.
+* Held-volume exemption along the lift and the extraction (and their reverses when putting back): the space the
+  held volume sweeps on these two lines is checked before anything moves, cube by cube, against every other
+  object's volume and never-observed-free space (:func:`extraction_problem`, a 6 mm margin); the checker then
+  checks the held volume on these lines against the shelf and the robot only (``held_exempt``), not again
+  against belief obstacles, with its clearance made for arbitrary motions (up to 2-3 cm with the distance
+  bound's slack). The robot itself is checked against everything. This rests on the paper's extraction
+  condition (objects are convex and lie in the sweep of their visible surface along -x), which also cuts
+  revealed objects' volumes to where they can be (``volumes.plausible_volumes``).
 
 Known-empty prior: an object standing where it was first seen lies inside the shelf
 (``volumes.conservative_in_shelf`` cuts its conservative volume to the workspace). When it is grasped, the grid
@@ -268,21 +269,73 @@ def sweep_volume(vol_ws: np.ndarray, lift_voxels: int = 0) -> np.ndarray:
     return np.arange(X)[:, None, None] <= back[None]
 
 
-def extraction_problem(belief: Belief, slot: int, lift_m: float) -> str:
-    """Why pulling ``slot`` straight out (lifted by ``lift_m``) would sweep unsafe space, or "": the sweep
-    (:func:`sweep_volume`) of its conservative volume meets another object's conservative volume or
-    never-observed-free space outside every object's volume (the held checker checks the executed line too)."""
-    ws = belief.config.workspace
-    cons_ws = workspace_cons(belief)
-    sweep = sweep_volume(cons_ws[slot], math.ceil(lift_m / ws.voxel_m - 1e-9)) & ~cons_ws[slot]
-    others = [int(j) for j in np.flatnonzero(np.asarray(belief.models.label) >= 0) if j != slot]
-    hit = [j for j in others if np.any(cons_ws[j] & sweep)]
+def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: float = 0.0) -> str:
+    """Why lifting ``slot`` by ``lift_m`` and pulling it straight out along -x would sweep unsafe space, or "".
+
+    The object's plausible volume (:func:`volumes.plausible_volumes`; pass the belief with the grasp-time cuts of
+    :func:`mark_outside_empty`) is lifted by ``lift_m`` (each point up its own column: objects do not stack)
+    and swept as grid-voxel cubes in steps of half a voxel along -x until it has left the shelf (x < 0). Under
+    the paper's extraction condition a point of the object and its row's observed front bound a segment of
+    object, so a cube still wholly behind its row's front (:func:`volumes.observed_front_index`) is the lifted
+    object's own space. Every other swept cube (in front of the lifted object) must not meet another object's
+    plausible volume (its grid voxels
+    grown by one, looked up at the cube's centre: every cube within one voxel) nor a never-observed-free
+    workspace voxel outside the object's own rest volume (looked up at the cube's 8 corners; the floor band
+    cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption). Along these two
+    lines the held checker relies on this check for the held volume against belief obstacles (module docs).
+    """
+    m, ws = belief.models, belief.config.workspace
+    v = m.grid.voxel_m
+    vols = volumes.plausible_volumes(belief)
+    pts = slot_points(belief, slot, vols[slot])
+    if len(pts) == 0:
+        return f"object {slot} has no volume"
+    half = v / 2
+    lifts = np.arange(0.0, lift_m + half, half)
+    lifts[-1] = lift_m
+    travel = float(pts[:, 0].max() + half)
+    pulls = np.arange(half, travel + half, half)
+    # The lift: each cube moves up its own column (objects do not stack): nothing to check. The pull: a cube of
+    # the lifted volume is own space while it stays behind its row's observed front (convexity: between the
+    # front and a point of the object lies object); past it, it sweeps space in front of the lifted object.
+    front = volumes.observed_front_index(belief, slot)
+    if front is None:
+        front_x = np.full(len(pts), np.inf)  # no exemption
+    else:
+        g = m.grid
+        T = np.asarray(m.T_world_grid[slot], np.float64)
+        ids = np.argwhere(np.asarray(vols[slot]))  # the same order as slot_points
+        front_x = T[0, 3] + g.origin_m[0] + front[ids[:, 1], ids[:, 2]] * v  # the low face of the front voxel
+    lifted = pts + [0.0, 0.0, lift_m]
+    swept = np.concatenate([lifted - [dx, 0.0, 0.0] for dx in pulls])  # (M, 3) centres of the pulled cubes
+    behind = np.concatenate([lifted[:, 0] - dx - half >= front_x for dx in pulls])
+    swept = swept[~behind]
+    corners = swept[:, None, :] + half * np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(
+        3, 8
+    ).T[None] * (1 - 1e-3)  # corners a hair inside (float32 poses)
+    active = np.flatnonzero(np.asarray(m.label) >= 0)
+    hit = [int(j) for j in active if j != slot and _grid_lookup(belief, int(j), dilate_mask(vols[j], 1), swept).any()]
     if hit:
         return f"the extraction sweep of object {slot} meets objects {hit}"
-    hidden = int(np.count_nonzero(np.asarray(belief.net_occluded) & sweep & ~np.any(cons_ws, axis=0)))
-    if hidden:
-        return f"the extraction sweep of object {slot} meets {hidden} never-observed-free voxels"
+    rest_ws = workspace_cons(belief)[slot]
+    net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
+    hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+    if hidden.any():
+        return f"the extraction sweep of object {slot} meets never-observed-free space ({int(hidden.sum())} cubes)"
     return ""
+
+
+def _grid_lookup(belief: Belief, slot: int, mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(N,) bool: the ``slot`` grid voxel holding each world point (N, 3) is marked in ``mask`` (outside: False)."""
+    g = belief.models.grid
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    local = (pts - T[:3, 3]) @ T[:3, :3]
+    idx = np.floor((local - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
+    out = np.zeros(len(pts), bool)
+    k = idx[inside]
+    out[inside] = np.asarray(mask)[k[:, 0], k[:, 1], k[:, 2]]
+    return out
 
 
 def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
@@ -405,16 +458,24 @@ def refusal(belief: Belief, slot: int) -> str:
     return ""
 
 
-from jaxrecon.planning.rearrange import RearrangeConfig, blockers, rearrange, sweep_and_cone  # noqa: E402
-from jaxrecon.planning.sensing import ReconstructConfig, reconstruct  # noqa: E402
+_EXPORTS = {
+    "ReconstructConfig": "jaxrecon.planning.sensing",
+    "reconstruct": "jaxrecon.planning.sensing",
+    "RearrangeConfig": "jaxrecon.planning.rearrange",
+    "rearrange": "jaxrecon.planning.rearrange",
+    "sweep_and_cone": "jaxrecon.planning.rearrange",
+    "blockers": "jaxrecon.planning.rearrange",
+}
 
-__all__ = [
-    "Planner",
-    "PrimitiveResult",
-    "ReconstructConfig",
-    "RearrangeConfig",
-    "reconstruct",
-    "rearrange",
-    "sweep_and_cone",
-    "blockers",
-]
+
+def __getattr__(name: str):
+    """The primitives themselves live in :mod:`sensing` and :mod:`rearrange` (which import this module); they are
+    re-exported here lazily, so that importing any of the three first works."""
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = ["Planner", "PrimitiveResult", *_EXPORTS]  # noqa: F822 (lazy, see __getattr__)

@@ -58,16 +58,19 @@ class RearrangeConfig(GraspConfig):
 
 
 def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block_px: int = 4, lift_m: float = 0.02):
-    """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i``.
+    """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i`` (which objects to move, not a safety check:
+    the extraction is checked by ``primitives.extraction_problem`` and the held-object checker).
 
-    sweep: :func:`primitives.sweep_volume` of ``i``'s plausible volume (:func:`volumes.plausible_volumes`) at
-      rest and lifted by ``lift_m`` (the union).
-    cone: the workspace voxels between the camera and ``i``'s volume: projected into ``block_px``-pixel blocks,
-      a voxel counts if its block holds one of ``i``'s voxels and it is nearer than that block's farthest one.
+    sweep: :func:`primitives.sweep_volume` of ``i``'s plausible volume (:func:`volumes.plausible_volumes`,
+      resampled to workspace voxels by their centres) at rest and lifted by ``lift_m`` (the union).
+    cone: the workspace voxels between the camera and ``i``'s observed (optimistic) voxels: projected into
+      ``block_px``-pixel blocks, a voxel counts if its block holds one of those voxels and it is nearer than that
+      block's farthest one.
     """
     ws = belief.config.workspace
-    vol = workspace_cons(belief)[i]
+    vol = _centre_sampled(belief)[i]
     sweep = sweep_volume(vol) | sweep_volume(vol, math.ceil(lift_m / ws.voxel_m - 1e-9))
+    seen = np.asarray(volumes.in_workspace(belief.models, volumes.optimistic(belief.models), ws, cover=False))[i]
     c = ws.centres_np().reshape(-1, 3)
     T_cw = np.linalg.inv(np.asarray(camera_T_world_cam, np.float64))
     pc = c @ T_cw[:3, :3].T + T_cw[:3, 3]
@@ -78,7 +81,7 @@ def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block
         pc[:, 1] * f * 160.0 / block_px
     ).astype(np.int64)
     # Neighbouring blocks too: a voxel's projection spans a few pixels.
-    mine = vol.reshape(-1) & ok
+    mine = seen.reshape(-1) & ok
     far: dict = {}
     for dk in (-100003, 0, 100003):
         for dj in (-1, 0, 1):
@@ -86,15 +89,21 @@ def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block
                 if d > far.get(k, -1.0):
                     far[k] = d
     lim = np.array([far.get(k, -1.0) for k in key])
-    cone = (ok & (z < lim)).reshape(vol.shape) & ~vol
+    cone = (ok & (z < lim)).reshape(vol.shape) & ~vol & ~seen
     return sweep, cone
+
+
+def _centre_sampled(belief: Belief) -> np.ndarray:
+    """(n_max, X, Y, Z) the plausible volumes on the workspace, by voxel centres (not covering)."""
+    ws = belief.config.workspace
+    return np.asarray(volumes.in_workspace(belief.models, volumes.plausible_volumes(belief), ws, cover=False))
 
 
 def blockers(belief: Belief, camera_T_world_cam: np.ndarray, i: int) -> tuple[list[int], dict]:
     """(slots whose volumes meet ``i``'s sweep or vision cone, details). Volumes: :func:`volumes.plausible_volumes`
-    (revealed and reconstructed objects' conservative volumes cut to where the object can be)."""
+    (revealed and reconstructed objects' conservative volumes cut to where the object can be), by voxel centres."""
     sweep, cone = sweep_and_cone(belief, camera_T_world_cam, i)
-    cons_ws = workspace_cons(belief)
+    cons_ws = _centre_sampled(belief)
     active = np.asarray(belief.models.label) >= 0
     hit = [int(j) for j in np.flatnonzero(active) if j != i and np.any(cons_ws[j] & (sweep | cone))]
     hidden = np.asarray(belief.net_occluded) & sweep & ~cons_ws[i] & ~np.any(cons_ws, axis=0)
@@ -219,7 +228,7 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         cons_ws = workspace_cons(ctx.belief)
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in now}
         j = min(now, key=lambda s: front[s])  # front-most first: it may stand in front of another blocker
-        why = extraction_problem(ctx.belief, j, cfg.lift_m)
+        why = extraction_problem(ctx.belief, j, cfg.lift_m, ctx.floor_band_m)
         if why:
             return _done(ctx, "failed", f"blocker {j} cannot be moved now: {why}", t0, **details)
         goal, why = plan_placement(ctx, j, sweep | cone | cons_ws[i], cfg)

@@ -120,7 +120,8 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
         if face is None:
             why = f"object {i} has no observed surface"
         else:  # the pull-out sweep of the volume it will carry (with the size prior)
-            why = extraction_problem(mark_outside_empty(ctx.belief, i, face[0], cfg.assumed_max_depth_m), i, cfg.lift_m)
+            b_cut = mark_outside_empty(ctx.belief, i, face[0], cfg.assumed_max_depth_m)
+            why = extraction_problem(b_cut, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return _done(ctx, "refused", why, t0)
     p, why = pick(ctx, i, cfg, fail_after_attach=cfg.fail_after == "attach")

@@ -1,0 +1,40 @@
+"""Algorithm 2 (jaxrecon.algorithms.monotone) on the paper's instance 5-1-1: every object reconstructed, no hidden
+space left, zero ground-truth collisions; and the pieces it relies on (receding shelf boxes)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from jaxrecon.algorithms import TIMING_KEYS, get
+from jaxrecon.planning.grasping import receding_boxes
+from sims.world import World
+
+
+def test_receding_boxes_are_those_a_lift_and_a_pull_cannot_approach():
+    boxes = np.array(
+        [
+            [[0.0, -0.4, -0.02], [0.3, 0.4, 0.0]],  # floor, below
+            [[0.3, -0.4, 0.0], [0.32, 0.4, 0.3]],  # back wall, behind, full height
+            [[0.0, -0.4, 0.3], [0.3, 0.4, 0.32]],  # top board: the lift approaches it
+            [[0.0, 0.4, 0.0], [0.3, 0.42, 0.3]],  # side wall, beside
+            [[0.15, -0.1, 0.0], [0.2, 0.1, 0.05]],  # a low block behind: the lift could approach it
+            [[-0.1, -0.1, 0.0], [-0.05, 0.1, 0.3]],  # in front: the pull approaches it
+        ]
+    )
+    lo, hi = np.array([0.05, -0.05, 0.0]), np.array([0.12, 0.05, 0.09])
+    assert receding_boxes(boxes, lo, hi, 0.02) == (0, 1, 3)
+
+
+def test_ours_reconstructs_every_object_of_5_1_1_without_collisions(paper):
+    lines: list[str] = []
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        t0 = time.perf_counter()
+        r = get("ours")(world, seed=0, deadline_s=t0 + paper.timeout_for(world.instance), log=lines.append)
+        assert world.audit.collisions == []
+        assert world.held is None
+    assert r.success, (r.failure_reason, lines)
+    assert r.n_reconstructed == 5 and r.remaining_occluded_m3 == 0.0
+    assert r.actions >= 5 and set(r.timings_s) == set(TIMING_KEYS) and set(r.calls) == set(TIMING_KEYS)
+    assert sum(line.startswith("reconstruct(") and ": ok" in line for line in lines) == 5
