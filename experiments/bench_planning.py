@@ -98,7 +98,7 @@ def bench_planning(instances_path: Path, repeats: int = 20) -> dict:
                 free[r.ok] = checker.check(r.q[r.ok]).free if r.ok.any() else free[r.ok]
                 ik_ok.append((float(r.ok.mean()), float(free.mean())))  # (IK accepted, and collision-free)
 
-            ik_ms.append(median_ms(ik_batch, repeats=max(3, repeats // 4), warmup=1))
+            ik_ms.append(median_ms(ik_batch, repeats=max(9, repeats // 2), warmup=2))  # noisy on 2 cores
     ok = [s == "ok" for s in statuses]
     ours = 1e3 * statistics.median(times) if times else float("nan")
     return {
