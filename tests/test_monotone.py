@@ -19,12 +19,22 @@ def test_receding_boxes_are_those_a_lift_and_a_pull_cannot_approach():
             [[0.3, -0.4, 0.0], [0.32, 0.4, 0.3]],  # back wall, behind, full height
             [[0.0, -0.4, 0.3], [0.3, 0.4, 0.32]],  # top board: the lift approaches it
             [[0.0, 0.4, 0.0], [0.3, 0.42, 0.3]],  # side wall, beside
-            [[0.15, -0.1, 0.0], [0.2, 0.1, 0.05]],  # a low block behind: the lift could approach it
+            [[0.15, -0.1, 0.0], [0.2, 0.1, 0.05]],  # a low block behind: its gaps only grow too
             [[-0.1, -0.1, 0.0], [-0.05, 0.1, 0.3]],  # in front: the pull approaches it
+            [[0.1, -0.1, 0.1], [0.2, 0.1, 0.2]],  # above the volume's bottom: the lift approaches it
         ]
     )
     lo, hi = np.array([0.05, -0.05, 0.0]), np.array([0.12, 0.05, 0.09])
-    assert receding_boxes(boxes, lo, hi, 0.02) == (0, 1, 3)
+    assert receding_boxes(boxes, lo, hi, 0.02) == (0, 1, 3, 4)
+    # Brute force: the distance from the volume's corners to each box along the lift then the pull.
+    corners = np.array(np.meshgrid(*zip(lo, hi), indexing="ij")).reshape(3, -1).T
+    path = [corners + [0, 0, dz] for dz in np.linspace(0, 0.02, 5)] + [
+        corners + [-dx, 0, 0.02] for dx in np.linspace(0, 0.2, 21)
+    ]
+    for k, (blo, bhi) in enumerate(boxes):
+        gaps = [np.linalg.norm(np.maximum(np.maximum(blo - p, p - bhi), 0), axis=1) for p in path]
+        receding = all(np.all(b >= a - 1e-12) for a, b in zip(gaps, gaps[1:]))
+        assert receding == (k in (0, 1, 3, 4)), k
 
 
 def test_ours_reconstructs_every_object_of_5_1_1_without_collisions(paper):

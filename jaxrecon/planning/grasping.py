@@ -223,16 +223,16 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
 
 def receding_boxes(boxes: np.ndarray, lo: np.ndarray, hi: np.ndarray, lift_m: float) -> tuple[int, ...]:
     """Indices of the axis-aligned shelf boxes (K, 2, 3) that lifting a volume with bounding box ``lo``-``hi``
-    (world, metres) by ``lift_m`` and then pulling it along -x cannot bring closer to any of its points: boxes
-    wholly below it; boxes wholly behind it (+x) or beside it (y) that span its height range and the lift (and,
-    beside it, reach at least as deep as it). The distance to such a box only stays or grows on these lines."""
+    (world, metres) and then pulling it along -x cannot bring closer to any of its points.
+
+    The distance from a point to a box is the norm of the per-axis gaps. Lifting changes only the z gap, which
+    cannot shrink if the box does not start above the point (box ``lo_z <= lo[2]``); pulling along -x changes
+    only the x gap, which cannot shrink if the box reaches at least as far back as the point (box
+    ``hi_x >= hi[0]``). ``lift_m`` does not enter: the conditions hold throughout both motions."""
+    del lift_m
     out = []
     for k, (blo, bhi) in enumerate(np.asarray(boxes, np.float64).reshape(-1, 2, 3)):
-        spans_z = blo[2] <= lo[2] and bhi[2] >= hi[2] + lift_m
-        below = bhi[2] <= lo[2]
-        behind = blo[0] >= hi[0] and spans_z
-        beside = (bhi[1] <= lo[1] or blo[1] >= hi[1]) and spans_z and bhi[0] >= hi[0]
-        if below or behind or beside:
+        if blo[2] <= lo[2] and bhi[0] >= hi[0]:
             out.append(k)
     return tuple(out)
 

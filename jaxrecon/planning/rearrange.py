@@ -37,7 +37,6 @@ from jaxrecon.planning.primitives import (
     PrimitiveResult,
     extraction_problem,
     grasp_point,
-    sweep_volume,
     tcp_pose,
     workspace_cons,
 )
@@ -61,15 +60,18 @@ def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block
     """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i`` (which objects to move, not a safety check:
     the extraction is checked by ``primitives.extraction_problem`` and the held-object checker).
 
-    sweep: :func:`primitives.sweep_volume` of ``i``'s plausible volume (:func:`volumes.plausible_volumes`,
-      resampled to workspace voxels by their centres) at rest and lifted by ``lift_m`` (the union).
+    sweep: the space in front of ``i``'s plausible volume (:func:`volumes.plausible_volumes`, resampled to
+      workspace voxels by their centres) at rest and lifted by ``lift_m`` (the union): per (y, z) row, the
+      voxels up to the row's front-most voxel of the volume. Behind that, the row is the object's own space
+      when it is pulled out (see ``primitives.extraction_problem``).
     cone: the workspace voxels between the camera and ``i``'s observed (optimistic) voxels: projected into
       ``block_px``-pixel blocks, a voxel counts if its block holds one of those voxels and it is nearer than that
       block's farthest one.
     """
     ws = belief.config.workspace
     vol = _centre_sampled(belief)[i]
-    sweep = sweep_volume(vol) | sweep_volume(vol, math.ceil(lift_m / ws.voxel_m - 1e-9))
+    k = math.ceil(lift_m / ws.voxel_m - 1e-9)
+    sweep = _front_sweep(vol) | _front_sweep(np.concatenate([np.zeros_like(vol[:, :, :k]), vol[:, :, :-k]], axis=2))
     seen = np.asarray(volumes.in_workspace(belief.models, volumes.optimistic(belief.models), ws, cover=False))[i]
     c = ws.centres_np().reshape(-1, 3)
     T_cw = np.linalg.inv(np.asarray(camera_T_world_cam, np.float64))
@@ -91,6 +93,13 @@ def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block
     lim = np.array([far.get(k, -1.0) for k in key])
     cone = (ok & (z < lim)).reshape(vol.shape) & ~vol & ~seen
     return sweep, cone
+
+
+def _front_sweep(vol: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) bool: per (y, z) row of ``vol``, the voxels at or in front of (lower x) its front-most voxel."""
+    X = vol.shape[0]
+    front = np.where(vol.any(axis=0), np.argmax(vol, axis=0), -1)
+    return np.arange(X)[:, None, None] <= front[None]
 
 
 def _centre_sampled(belief: Belief) -> np.ndarray:
