@@ -257,18 +257,6 @@ def dilate_mask(mask: np.ndarray, r: int) -> np.ndarray:
     return out
 
 
-def sweep_volume(vol_ws: np.ndarray, lift_voxels: int = 0) -> np.ndarray:
-    """(X, Y, Z) bool: the space a workspace volume ``vol_ws`` (X, Y, Z) sweeps when pulled along -x out of the
-    shelf after being lifted by ``lift_voxels`` whole voxels: every voxel of a lifted (y, z) row at or in front
-    of that row's back-most voxel of the volume."""
-    vol = np.asarray(vol_ws, bool)
-    if lift_voxels:
-        vol = np.concatenate([np.zeros_like(vol[:, :, :lift_voxels]), vol[:, :, :-lift_voxels]], axis=2)
-    X = vol.shape[0]
-    back = np.where(vol.any(axis=0), X - 1 - np.argmax(vol[::-1], axis=0), -1)  # (Y, Z)
-    return np.arange(X)[:, None, None] <= back[None]
-
-
 def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: float = 0.0) -> str:
     """Why lifting ``slot`` by ``lift_m`` and pulling it straight out along -x would sweep unsafe space, or "".
 
@@ -361,12 +349,9 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     ext = np.concatenate([np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)])
     local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
     pts = local @ T[:3, :3].T + T[:3, 3]
-    cons_ws = workspace_cons(belief)
-    others = np.delete(cons_ws, slot, axis=0).any(axis=0)
-    hidden = np.asarray(belief.net_occluded) & ~cons_ws[slot]
-    bad = _ws_lookup(belief, dilate_mask(others | hidden, 1), pts)
-    if bad.any():
-        return f"{int(bad.sum())} of {len(pts)} voxels swept by the lift meet hidden space or another object"
+    bad = _near_others_or_hidden(belief, slot, pts, belief.net_occluded)
+    if bad:
+        return f"{bad} of {len(pts)} voxels swept by the lift meet hidden space or another object"
     return ""
 
 
@@ -379,14 +364,20 @@ def rest_problem(belief: Belief, slot: int, T_world_grid: np.ndarray, floor_band
     pts = slot_points(belief, slot, cons, T_world_grid)
     if len(pts) == 0:
         return "no conservative volume"
-    ws = belief.config.workspace
+    net = volumes.floor_cleared(belief.net_occluded, floor_band_m, belief.config.workspace.voxel_m)
+    bad = _near_others_or_hidden(belief, slot, pts, net)
+    if bad:
+        return f"{bad} of {len(pts)} voxels at the placement meet hidden space or another object"
+    return ""
+
+
+def _near_others_or_hidden(belief: Belief, slot: int, pts: np.ndarray, net_occluded) -> int:
+    """How many world points (N, 3) lie within one workspace voxel of another object's volume or of
+    never-observed-free space (``net_occluded``) outside ``slot``'s own volume."""
     cons_ws = workspace_cons(belief)
     others = np.delete(cons_ws, slot, axis=0).any(axis=0)
-    hidden = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~cons_ws[slot]
-    bad = _ws_lookup(belief, dilate_mask(others | hidden, 1), pts)
-    if bad.any():
-        return f"{int(bad.sum())} of {len(pts)} voxels at the placement meet hidden space or another object"
-    return ""
+    hidden = np.asarray(net_occluded) & ~cons_ws[slot]
+    return int(np.count_nonzero(_ws_lookup(belief, dilate_mask(others | hidden, 1), pts)))
 
 
 def mark_outside_empty(
