@@ -241,3 +241,37 @@ def test_check_compiles_once_per_batch_size(boxes, caplog):
         use([2, 3, 9, 40, 200, 600], held[1])  # other batch sizes, another held object (other voxel count)
     compiles = [r.getMessage()[:80] for r in caplog.records if "Compiling" in r.getMessage()]
     assert n_fresh >= 1 and len(compiles) == n_fresh, compiles
+
+
+def test_held_exemptions_remove_only_what_they_name(boxes):
+    """``held_ignore_boxes`` drops the named shelf boxes from the held part only; ``held_exempt`` drops belief
+    obstacles from the held part only: the shelf boxes and the robot stay checked."""
+    world = boxes
+    belief = reconstruct(world, first_belief(world), 0)
+    touch = [FRONT0_X - 0.0005, 0.0, 0.046]
+    approach = travel(world, world.q, touch)
+    world.execute(Motion(approach, events=(SuctionEvent(len(approach) - 1, "attach", 0),), label="grasp"))
+    T_tcp_grid = grasp_offset(belief, 0, world.tcp_pose())
+    q_side = ik(world, [0.06, 0.37, 0.066], q0=world.q)  # held volume into the +y wall (shelf box 2)
+    q_floor = ik(world, [0.06, 0.0, 0.035], q0=world.q)  # held volume into the floor (shelf box 0)
+    qs = np.stack([q_side, q_floor])
+    checker = BeliefCollisionChecker(world.robot, world.shelf)
+    everything = np.ones(belief.config.workspace.shape, bool)
+    for kw, want in (
+        (dict(), [True, True]),
+        (dict(held_exempt=everything), [True, True]),
+        (dict(held_ignore_boxes=(0,)), [True, False]),
+        (dict(held_ignore_boxes=(2,)), [True, True]),  # beside the wall the volume also meets unseen space
+        (dict(held_ignore_boxes=(2,), held_exempt=everything), [False, True]),
+        (dict(held_ignore_boxes=(0, 2), held_exempt=everything), [False, False]),
+    ):
+        checker.update(belief, held_slot=0, T_tcp_grid=T_tcp_grid, **kw)
+        r = checker.check(qs)
+        assert list(r.held) == want, (kw, r)
+        assert not r.shelf_or_self.any()
+        for q, free in zip(qs, r.free):
+            assert free or not checker.is_free_fast(q), kw  # the fast path never calls free what check does not
+    with pytest.raises(ShapeError, match="held_ignore_boxes"):
+        checker.update(belief, held_slot=0, T_tcp_grid=T_tcp_grid, held_ignore_boxes=(7,))
+    with pytest.raises(ShapeError, match="held_exempt"):
+        checker.update(belief, held_exempt=everything)

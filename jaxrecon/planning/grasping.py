@@ -56,9 +56,6 @@ class Pick:
       q_out: the configuration after the extraction (None until it is executed).
       ignore_boxes: shelf boxes the lift and the pull cannot approach (:func:`receding_boxes`), not checked against
         the held object on those lines.
-      rest_ws: (X, Y, Z) bool workspace mask exempted for the held volume along the lift, the extraction and their
-        reverses: all of it (their sweep was checked by ``primitives.extraction_problem``; see
-        :mod:`jaxrecon.planning.primitives`).
     """
 
     slot: int
@@ -67,7 +64,6 @@ class Pick:
     extract: np.ndarray | None = None
     executed: list = dataclasses.field(default_factory=list)
     q_out: np.ndarray | None = None
-    rest_ws: np.ndarray | None = None
     ignore_boxes: tuple = ()
 
     @property
@@ -136,14 +132,17 @@ def out_distance(b: Belief, i: int, out_margin_m: float, T_world_grid=None) -> f
     return float(pts[:, 0].max() + b.models.grid.voxel_m / 2 + out_margin_m)
 
 
-def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False) -> tuple[Pick | None, str]:
+def pick(
+    ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False, sweep_checked: bool = False
+) -> tuple[Pick | None, str]:
     """Grasp ``i`` on its observed front face, lift it by ``lift_m`` and pull it straight out along -x.
 
     The caller has checked that ``i`` may be touched. On success the robot holds ``i`` out of the shelf
     (``ctx.held_slot``, ``ctx.T_tcp_grid`` set; the belief carries the known-empty cuts of the held volume)
     and the :class:`Pick` says how to put it back. On failure: (None, why); if it failed after the attach,
     the object was put back first (:func:`put_back`), and the reason says whether that worked.
-    ``fail_after_attach`` (testing only) fails on purpose right after the attach.
+    ``fail_after_attach`` (testing only) fails on purpose right after the attach. ``sweep_checked``: the caller
+    already found ``primitives.extraction_problem`` empty for this belief and configuration (not repeated).
     """
     b = ctx.belief
     face = grasp_point(b, i)
@@ -157,7 +156,7 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
     b_held = mark_outside_empty(b, i, face[0], cfg.assumed_max_depth_m)
     T_out = T_lift.copy()
     T_out[0, 3] -= out_distance(b_held, i, cfg.out_margin_m)
-    why = extraction_problem(b_held, i, cfg.lift_m, ctx.floor_band_m)
+    why = "" if sweep_checked else extraction_problem(b_held, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return None, why
     ctx.checker.update(b)
@@ -192,17 +191,14 @@ def pick(ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
     held_pts = slot_points(b_held, i, volumes.plausible_volumes(b_held)[i])
     ignore = receding_boxes(np.asarray(ctx.env.shelf.boxes), held_pts.min(0), held_pts.max(0), cfg.lift_m)
-    p = Pick(i, approach, lift, executed=[approach[-1:]], rest_ws=np.ones(b.config.workspace.shape, bool),
-             ignore_boxes=ignore)  # fmt: skip
+    p = Pick(i, approach, lift, executed=[approach[-1:]], ignore_boxes=ignore)
 
     def fail(reason: str) -> tuple[None, str]:
         return None, f"{reason}; {recovery_note(put_back(ctx, p, cfg))}"
 
     if fail_after_attach:
         return fail("injected failure after the attach")
-    ctx.checker.update(
-        b_held, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws, held_ignore_boxes=p.ignore_boxes
-    )
+    _check_for_extraction(ctx, p)
     if not ctx.checker.check(lift[-1:]).free[0]:
         return fail("the held object is not free at the lifted pose")
     p.executed = [lift]
@@ -237,6 +233,17 @@ def receding_boxes(boxes: np.ndarray, lo: np.ndarray, hi: np.ndarray, lift_m: fl
     return tuple(out)
 
 
+def _check_for_extraction(ctx: Planner, p: Pick) -> None:
+    """Configure the checker for the lift and the extraction (and their reverses) of the held ``p.slot``: the held
+    volume against the shelf boxes it may approach and the robot only; its sweep against belief obstacles was
+    checked by ``primitives.extraction_problem`` before the pick (see :mod:`jaxrecon.planning.primitives`)."""
+    everything = np.ones(ctx.belief.config.workspace.shape, bool)
+    ctx.checker.update(
+        ctx.belief, held_slot=p.slot, T_tcp_grid=ctx.T_tcp_grid, held_exempt=everything,
+        held_ignore_boxes=p.ignore_boxes,
+    )  # fmt: skip
+
+
 def recovery_note(problem: str) -> str:
     return "object put back" if not problem else f"recovery failed: {problem}"
 
@@ -254,9 +261,7 @@ def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
             why = _plan_and_go(ctx, p.q_out, "back to the post-extraction pose", f"return {i}")
             if why:
                 return why + " (object still held)"
-    ctx.checker.update(
-        ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid, held_exempt=p.rest_ws, held_ignore_boxes=p.ignore_boxes
-    )
+    _check_for_extraction(ctx, p)
     for seg in p.executed[:0:-1]:
         back = seg[::-1]
         back = back[int(np.argmin(np.max(np.abs(back - ctx.q()), axis=1))) :]
@@ -319,23 +324,17 @@ class PlaceGoal:
     q_end: np.ndarray
 
 
-def place_goal(ctx: Planner, T_world_grid: np.ndarray, cfg: GraspConfig, n_seeds: int = 48) -> PlaceGoal | None:
-    """The tcp poses of setting the held object down with its grid at ``T_world_grid`` (same grasp), validated
-    by IK (a continuous family through insertion, lowering and retreat; the end free under the checker as
-    configured, which should be the belief without the held slot); None if no family is found."""
-    i = ctx.held_slot
-    T_rest = np.asarray(T_world_grid, np.float64) @ np.linalg.inv(ctx.T_tcp_grid)
+def place_poses(b: Belief, slot: int, T_world_grid, T_tcp_grid, cfg: GraspConfig) -> PlaceGoal:
+    """The tcp poses of setting ``slot`` down with its grid at ``T_world_grid`` and the grasp ``T_tcp_grid``
+    (``q_end`` None: the caller finds the IK family, :func:`family`)."""
+    T_rest = np.asarray(T_world_grid, np.float64) @ np.linalg.inv(T_tcp_grid)
     T_lift = T_rest.copy()
     T_lift[2, 3] += cfg.lift_m
-    T_lift_grid = T_lift @ ctx.T_tcp_grid
     T_out = T_lift.copy()
-    T_out[0, 3] -= out_distance(ctx.belief, i, cfg.out_margin_m, T_lift_grid)
+    T_out[0, 3] -= out_distance(b, slot, cfg.out_margin_m, T_lift @ T_tcp_grid)
     T_retreat = T_rest.copy()
     T_retreat[:3, 3] -= cfg.pregrasp_m * T_rest[:3, 2]
-    q_end = family(ctx, T_lift, T_out, T_rest, T_retreat, n_seeds)
-    if q_end is None:
-        return None
-    return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, q_end)
+    return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, None)
 
 
 def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:

@@ -26,9 +26,9 @@ from jaxrecon.planning.grasping import (
     GraspConfig,
     PlaceGoal,
     family,
-    out_distance,
     pick,
     place,
+    place_poses,
     put_back,
     recovery_note,
 )
@@ -150,18 +150,6 @@ def reachable_placements(
     return on_floor & swept[:, c + 1 :]
 
 
-def _goal(ctx: Planner, j: int, T_world_grid, T_tcp_grid, cfg: RearrangeConfig) -> PlaceGoal:
-    """The tcp poses of setting ``j`` down with its grid at ``T_world_grid`` and the grasp ``T_tcp_grid``."""
-    T_rest = np.asarray(T_world_grid, np.float64) @ np.linalg.inv(T_tcp_grid)
-    T_lift = T_rest.copy()
-    T_lift[2, 3] += cfg.lift_m
-    T_out = T_lift.copy()
-    T_out[0, 3] -= out_distance(ctx.belief, j, cfg.out_margin_m, T_lift @ T_tcp_grid)
-    T_retreat = T_rest.copy()
-    T_retreat[:3, 3] -= cfg.pregrasp_m * T_rest[:3, 2]
-    return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, None)
-
-
 def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig) -> tuple[PlaceGoal | None, str]:
     """A placement of ``j`` (not yet picked) validated by IK with the grasp its pick will use, or (None, why)."""
     b = ctx.belief
@@ -179,7 +167,7 @@ def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig
         return None, f"no free placement of object {j} ({int(free.sum())} free cells)"
     ctx.checker.update(b)
     for x, y, yaw in drawn[: cfg.ik_tries]:
-        goal = _goal(ctx, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg)
+        goal = place_poses(ctx.belief, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg)
         q_end = family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, cfg.goal_seeds)
         if q_end is not None:
             return dataclasses.replace(goal, q_end=q_end), ""
@@ -193,7 +181,7 @@ def move_object(ctx: Planner, j: int, goal: PlaceGoal, cfg: RearrangeConfig) -> 
     if p is None:
         return why + settle(ctx)
     ctx.sense()  # j's old place is in view now
-    goal = dataclasses.replace(_goal(ctx, j, goal.T_world_grid, ctx.T_tcp_grid, cfg), q_end=goal.q_end)
+    goal = dataclasses.replace(place_poses(ctx.belief, j, goal.T_world_grid, ctx.T_tcp_grid, cfg), q_end=goal.q_end)
     why = place(ctx, goal, cfg)
     if why and ctx.held_slot is not None:
         why = f"{why}; {recovery_note(put_back(ctx, p, cfg))}"

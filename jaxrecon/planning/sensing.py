@@ -124,7 +124,7 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
             why = extraction_problem(b_cut, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return _done(ctx, "refused", why, t0)
-    p, why = pick(ctx, i, cfg, fail_after_attach=cfg.fail_after == "attach")
+    p, why = pick(ctx, i, cfg, fail_after_attach=cfg.fail_after == "attach", sweep_checked=True)
     if p is None:
         return _done(ctx, "failed", why + settle(ctx), t0, still_held=ctx.held_slot is not None)
     history: list[int] = []
