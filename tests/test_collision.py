@@ -149,13 +149,18 @@ def reconstruct(world: World, belief, i: int):
     return perceive(belief, dataclasses.replace(world.observe(), held_object=i), T_world_grid_held=T_start @ offset)
 
 
-def test_a_held_object_pushed_into_the_wall_is_reported(boxes):
-    world = boxes
+def grasp_front_box(world: World):
+    """Sense object 0 all round, then attach it at its front face: (belief, touch position, T_tcp_grid)."""
     belief = reconstruct(world, first_belief(world), 0)
     touch = [FRONT0_X - 0.0005, 0.0, 0.046]
     approach = travel(world, world.q, touch)
     world.execute(Motion(approach, events=(SuctionEvent(len(approach) - 1, "attach", 0),), label="grasp"))
-    T_tcp_grid = grasp_offset(belief, 0, world.tcp_pose())
+    return belief, touch, grasp_offset(belief, 0, world.tcp_pose())
+
+
+def test_a_held_object_pushed_into_the_wall_is_reported(boxes):
+    world = boxes
+    belief, touch, T_tcp_grid = grasp_front_box(world)
     # Lift clear of the floor (the conservative volume's bottom voxels straddle it), then pull out.
     up = [touch[0], 0.0, 0.066]
     out = line(world, world.q, touch, up)
@@ -247,11 +252,7 @@ def test_held_exemptions_remove_only_what_they_name(boxes):
     """``held_ignore_boxes`` drops the named shelf boxes from the held part only; ``held_exempt`` drops belief
     obstacles from the held part only: the shelf boxes and the robot stay checked."""
     world = boxes
-    belief = reconstruct(world, first_belief(world), 0)
-    touch = [FRONT0_X - 0.0005, 0.0, 0.046]
-    approach = travel(world, world.q, touch)
-    world.execute(Motion(approach, events=(SuctionEvent(len(approach) - 1, "attach", 0),), label="grasp"))
-    T_tcp_grid = grasp_offset(belief, 0, world.tcp_pose())
+    belief, touch, T_tcp_grid = grasp_front_box(world)
     q_side = ik(world, [0.06, 0.37, 0.066], q0=world.q)  # held volume into the +y wall (shelf box 2)
     q_floor = ik(world, [0.06, 0.0, 0.035], q0=world.q)  # held volume into the floor (shelf box 0)
     qs = np.stack([q_side, q_floor])
