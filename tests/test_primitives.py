@@ -126,3 +126,23 @@ def test_reconstruct_the_front_object_end_to_end(scene):
     unseen = result.details["unseen"]
     assert len(unseen) >= 2 and unseen[-1] <= result.details["target"] < unseen[0]
     assert set(result.timings_s) >= {"perception", "motion_planning", "ik", "pose_generation", "info_gain", "execution"}
+
+
+@pytest.mark.parametrize("r", [1, 2])
+def test_dilate_mask_is_a_cube_grown_without_wrapping(r):
+    """Against a brute-force oracle: a voxel is set iff some set voxel lies within r along every axis. A mark on
+    the last x layer must not reach the first (the back wall's shell is not carried to the opening)."""
+    from jaxrecon.planning.primitives import dilate_mask
+
+    rng = np.random.default_rng(r)
+    mask = rng.random((7, 6, 5)) < 0.04
+    mask[-1, 2, 2] = True
+    got = dilate_mask(mask, r)
+    on = np.argwhere(mask)
+    want = np.zeros_like(mask)
+    for idx in np.ndindex(mask.shape):
+        want[idx] = bool(np.any(np.all(np.abs(on - np.array(idx)) <= r, axis=1)))
+    np.testing.assert_array_equal(got, want)
+    lone = np.zeros((7, 6, 5), bool)
+    lone[-1, 2, 2] = True
+    assert not dilate_mask(lone, r)[0].any()

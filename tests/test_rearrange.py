@@ -47,7 +47,7 @@ def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_fro
 
     _, ctx = scene
     b = ctx.belief
-    sweep, cone = sweep_and_cone(b, ctx.env.camera.T_world_cam, 1)
+    sweep, cone = sweep_and_cone(b, ctx.env.camera, 1)
     cfg = RearrangeConfig()
     free = reachable_placements(b, 0, sweep | cone, cfg, ctx.floor_band_m)
     assert free.shape == (len(cfg.yaws), *b.config.workspace.shape[:2])
@@ -98,7 +98,7 @@ def test_rearrange_moves_the_reconstructed_blocker_safely(scene):
     start = world.truth.object_poses()[0].copy()
     target = world.truth.object_poses()[1].copy()
     grid_before = np.asarray(ctx.belief.models.T_world_grid[0], np.float64)
-    hit, _ = blockers(ctx.belief, ctx.env.camera.T_world_cam, 1)
+    hit, _ = blockers(ctx.belief, ctx.env.camera, 1)
     assert hit == [0]
     r = rearrange(ctx, 1)
     assert world.audit.collisions == []
@@ -114,10 +114,10 @@ def test_rearrange_moves_the_reconstructed_blocker_safely(scene):
     np.testing.assert_allclose(rel_after, rel_before, atol=3e-3)
     # The blocker's true box now lies outside the target's sweep and vision cone (the workspace voxels).
     b = ctx.belief
-    sweep, cone = sweep_and_cone(b, ctx.env.camera.T_world_cam, 1)
+    sweep, cone = sweep_and_cone(b, ctx.env.camera, 1)
     ws = b.config.workspace
     centres = ws.centres_np()[sweep | cone]
     inside = points_inside(world.instance.objects[0], now[0], centres, pad_m=ws.voxel_m / 2)
     assert not inside.any()
-    assert blockers(b, ctx.env.camera.T_world_cam, 1)[0] == []
+    assert blockers(b, ctx.env.camera, 1)[0] == []
     assert codes(ctx)[1] == order.REVEALED

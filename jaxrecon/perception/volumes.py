@@ -182,20 +182,19 @@ def hideable_occluded_m3(belief: Belief, floor_band_m: float = 0.0, shell_m: flo
     return float(jnp.count_nonzero(hideable_occluded(belief, floor_band_m, shell_m))) * v**3
 
 
-def behind_observed(belief: Belief, slot: int) -> np.ndarray | None:
-    """(X, Y, Z) bool grid mask of where ``slot``'s object can be under the paper's extraction condition, or None
-    when its grid is not axis-aligned with the world (no cut then).
+def behind_observed(belief: Belief, slot: int) -> np.ndarray:
+    """(X, Y, Z) bool grid mask of where ``slot``'s object can be under the paper's extraction condition.
 
     ASSUMPTION (the paper's appendix: objects are convex and lie in the sweep of their visible surface along
     -x): every point of the object has an observed surface point of it in front, along -x. So a grid voxel can
     hold part of the object only if its (y, z) row (grown by one voxel in y and z) holds an observed (optimistic)
     voxel at or in front of it, with one voxel of slack at the front. The cut removes the unseen voxels of the
-    object's grid that only other objects' shadows hide (its grid is wider than the object)."""
-    m = belief.models
-    T = np.asarray(m.T_world_grid[slot], np.float64)
-    if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
-        return None
-    opt = np.asarray(optimistic(m))[slot]
+    object's grid that only other objects' shadows hide (its grid is wider than the object).
+
+    The mask lives in the grid frame, which is world-aligned when the slot is created (grid x is the world's x
+    of the first view) and moves rigidly with the object; observations only add observed surface. So the mask
+    stays valid after the object is moved or turned."""
+    opt = np.asarray(optimistic(belief.models))[slot]
     return np.arange(opt.shape[0])[:, None, None] >= _front_index(opt)[None]
 
 
@@ -219,11 +218,10 @@ def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
 
 def plausible_volumes(belief: Belief) -> np.ndarray:
     """(n_max, X, Y, Z) grid masks: each revealed or reconstructed object's conservative volume (in the shelf)
-    cut to :func:`behind_observed` (unmoved slots only); the others' conservative volumes unchanged."""
+    cut to :func:`behind_observed` (moved or not: the cut lives in the grid frame); the others' conservative
+    volumes unchanged."""
     cons = np.array(conservative_in_shelf(belief))
     codes = np.asarray(order.status_codes(belief.status))
-    for s in np.flatnonzero((codes >= order.REVEALED) & ~np.asarray(belief.moved)):
-        keep = behind_observed(belief, int(s))
-        if keep is not None:
-            cons[s] &= keep
+    for s in np.flatnonzero(codes >= order.REVEALED):
+        cons[s] &= behind_observed(belief, int(s))
     return cons

@@ -248,11 +248,18 @@ def _ws_lookup(belief: Belief, mask_ws: np.ndarray, pts: np.ndarray) -> np.ndarr
 
 
 def dilate_mask(mask: np.ndarray, r: int) -> np.ndarray:
-    out = mask.copy()
-    for axis in range(3):
+    """``mask`` (any shape, bool) grown by ``r`` voxels along each axis in turn (a cube of side 2r + 1), without
+    wrapping around the array's edges (a wrap would carry the back wall's unseen shell to the opening)."""
+    out = np.asarray(mask, bool).copy()
+    for axis in range(out.ndim):
         cur = out.copy()
-        for s in range(1, r + 1):
-            cur |= np.roll(out, s, axis) | np.roll(out, -s, axis)  # wrap-around only adds (conservative)
+        n = out.shape[axis]
+        for s in range(1, min(r, n - 1) + 1):
+            lo = [slice(None)] * out.ndim
+            hi = [slice(None)] * out.ndim
+            lo[axis], hi[axis] = slice(0, n - s), slice(s, n)
+            cur[tuple(hi)] |= out[tuple(lo)]  # shifted up by s
+            cur[tuple(lo)] |= out[tuple(hi)]  # shifted down by s
         out = cur
     return out
 
@@ -399,9 +406,7 @@ def mark_outside_empty(
     lo = np.asarray(ws.origin_m) - 0.5 * m.grid.voxel_m
     hi = np.asarray(ws.high_m) + 0.5 * m.grid.voxel_m
     outside = ~np.all((c >= lo) & (c <= hi), axis=-1)
-    keep = volumes.behind_observed(belief, slot)
-    if keep is not None:
-        outside |= ~keep
+    outside |= ~volumes.behind_observed(belief, slot)
     if front_x is not None and max_depth_m is not None:
         outside |= c[..., 0] > float(front_x) + float(max_depth_m)
     outside = jnp.asarray(outside)

@@ -19,6 +19,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrecon.env import CameraInfo
 from jaxrecon.perception import order, volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.planning import placement
@@ -56,50 +57,88 @@ class RearrangeConfig(GraspConfig):
     goal_seeds: int = 48  # random IK seeds of a placement's family
 
 
-def sweep_and_cone(belief: Belief, camera_T_world_cam: np.ndarray, i: int, block_px: int = 4, lift_m: float = 0.02):
+def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02):
     """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i`` (which objects to move, not a safety check:
     the extraction is checked by ``primitives.extraction_problem`` and the held-object checker).
 
-    sweep: the space in front of ``i``'s plausible volume (:func:`volumes.plausible_volumes`, resampled to
-      workspace voxels by their centres) at rest and lifted by ``lift_m`` (the union): per (y, z) row, the
-      voxels up to the row's front-most voxel of the volume. Behind that, the row is the object's own space
-      when it is pulled out (see ``primitives.extraction_problem``).
-    cone: the workspace voxels between the camera and ``i``'s observed (optimistic) voxels: projected into
-      ``block_px``-pixel blocks, a voxel counts if its block holds one of those voxels and it is nearer than that
-      block's farthest one.
+    sweep: the space in front of ``i`` along -x, at rest and lifted by ``lift_m`` (the union): per (y, z) row
+      of ``i``'s plausible volume (:func:`volumes.plausible_volumes`, resampled to workspace voxels by their
+      centres), the voxels in front of the row's observed front (:func:`_row_fronts`). Behind it, the row is
+      the object's own space when it is pulled out, as in ``primitives.extraction_problem``.
+    cone: the vision cone, the workspace voxels that some line of sight from the camera to an observed
+      (optimistic) voxel of ``i`` passes through in front of it (:func:`vision_cone`).
     """
     ws = belief.config.workspace
     vol = _centre_sampled(belief)[i]
+    seen = np.asarray(volumes.in_workspace(belief.models, volumes.optimistic(belief.models), ws, cover=True))[i]
     k = math.ceil(lift_m / ws.voxel_m - 1e-9)
-    sweep = _front_sweep(vol) | _front_sweep(np.concatenate([np.zeros_like(vol[:, :, :k]), vol[:, :, :-k]], axis=2))
-    seen = np.asarray(volumes.in_workspace(belief.models, volumes.optimistic(belief.models), ws, cover=False))[i]
-    c = ws.centres_np().reshape(-1, 3)
-    T_cw = np.linalg.inv(np.asarray(camera_T_world_cam, np.float64))
-    pc = c @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = pc[:, 2]
-    ok = z > 1e-3
-    f = 1.0 / np.maximum(z, 1e-3)
-    key = np.floor(pc[:, 0] * f * 160.0 / block_px).astype(np.int64) * 100003 + np.floor(
-        pc[:, 1] * f * 160.0 / block_px
-    ).astype(np.int64)
-    # Neighbouring blocks too: a voxel's projection spans a few pixels.
-    mine = seen.reshape(-1) & ok
-    far: dict = {}
-    for dk in (-100003, 0, 100003):
-        for dj in (-1, 0, 1):
-            for k, d in zip(key[mine] + dk + dj, z[mine]):
-                if d > far.get(k, -1.0):
-                    far[k] = d
-    lim = np.array([far.get(k, -1.0) for k in key])
-    cone = (ok & (z < lim)).reshape(vol.shape) & ~vol & ~seen
+    front = _row_fronts(vol, seen)
+    lifted = np.full_like(front, -1)
+    lifted[:, k:] = front[:, :-k]
+    x = np.arange(vol.shape[0])[:, None, None]
+    sweep = (x <= front[None]) | (x <= lifted[None])
+    cone = vision_cone(ws.centres_np(), ws.voxel_m, seen, camera) & ~vol & ~seen
     return sweep, cone
 
 
-def _front_sweep(vol: np.ndarray) -> np.ndarray:
-    """(X, Y, Z) bool: per (y, z) row of ``vol``, the voxels at or in front of (lower x) its front-most voxel."""
-    X = vol.shape[0]
-    front = np.where(vol.any(axis=0), np.argmax(vol, axis=0), -1)
-    return np.arange(X)[:, None, None] <= front[None]
+def _row_fronts(vol: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """(Y, Z) int: per (y, z) row of ``vol`` (X, Y, Z bool), the last x index of the space in front of it: one
+    voxel in front of the row's first ``seen`` voxel (rows grown by one in y and z, as
+    :func:`volumes.observed_front_index`), or of its first ``vol`` voxel if that is nearer; -1 for rows
+    without volume."""
+    grown = _grow_yz(seen)
+    first_seen = np.where(grown.any(axis=0), np.argmax(grown, axis=0) - 1, vol.shape[0])
+    first_vol = np.where(vol.any(axis=0), np.argmax(vol, axis=0), -1)
+    return np.where(first_vol >= 0, np.minimum(first_vol, first_seen), -1)
+
+
+def _grow_yz(mask: np.ndarray) -> np.ndarray:
+    """``mask`` (X, Y, Z) grown by one voxel in y and z (no wrap-around)."""
+    out = mask.copy()
+    out[:, 1:] |= mask[:, :-1]
+    out[:, :-1] |= mask[:, 1:]
+    cur = out.copy()
+    cur[:, :, 1:] |= out[:, :, :-1]
+    cur[:, :, :-1] |= out[:, :, 1:]
+    return cur
+
+
+def vision_cone(centres_m: np.ndarray, voxel_m: float, seen: np.ndarray, camera: CameraInfo) -> np.ndarray:
+    """(X, Y, Z) bool: the voxels (centres ``centres_m`` (X, Y, Z, 3), world metres, side ``voxel_m``) that some
+    line of sight from the camera to a ``seen`` voxel passes through, nearer to the camera than that voxel.
+
+    By pixels: the seen voxels are splatted into a far-depth image (each as a square of its projected
+    half-diagonal) and a voxel is in the cone when the pixel of its centre holds a farther seen voxel. Camera
+    intrinsics and pose come from ``camera``.
+    """
+    K = np.asarray(camera.intrinsics.K, np.float64)
+    W, H = int(camera.intrinsics.width), int(camera.intrinsics.height)
+    T_cw = np.linalg.inv(np.asarray(camera.T_world_cam, np.float64))
+    f = max(K[0, 0], K[1, 1])
+
+    def proj(p):
+        pc = p.reshape(-1, 3) @ T_cw[:3, :3].T + T_cw[:3, 3]
+        z = pc[:, 2]
+        zs = np.maximum(z, 1e-6)
+        return np.floor(K[0, 0] * pc[:, 0] / zs + K[0, 2] + 0.5), np.floor(K[1, 1] * pc[:, 1] / zs + K[1, 2] + 0.5), z
+
+    far = np.full((H, W), -np.inf)
+    u, v, z = proj(centres_m[seen])
+    ok = z > 1e-3
+    u, v, z = u[ok].astype(int), v[ok].astype(int), z[ok]
+    r_seen = np.ceil(0.5 * math.sqrt(3) * voxel_m * f / z).astype(int)
+    for du in range(-int(r_seen.max(initial=0)), int(r_seen.max(initial=0)) + 1):
+        for dv in range(-int(r_seen.max(initial=0)), int(r_seen.max(initial=0)) + 1):
+            m = (abs(du) <= r_seen) & (abs(dv) <= r_seen)
+            uu, vv = u[m] + du, v[m] + dv
+            inside = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H)
+            np.maximum.at(far, (vv[inside], uu[inside]), z[m][inside])
+    u, v, z = proj(centres_m)
+    uu, vv = u.astype(int), v.astype(int)
+    ok = (uu >= 0) & (uu < W) & (vv >= 0) & (vv < H) & (z > 1e-3)
+    best = np.full(z.shape, -np.inf)
+    best[ok] = far[vv[ok], uu[ok]]
+    return (z < best).reshape(centres_m.shape[:-1])
 
 
 def _centre_sampled(belief: Belief) -> np.ndarray:
@@ -108,15 +147,29 @@ def _centre_sampled(belief: Belief) -> np.ndarray:
     return np.asarray(volumes.in_workspace(belief.models, volumes.plausible_volumes(belief), ws, cover=False))
 
 
-def blockers(belief: Belief, camera_T_world_cam: np.ndarray, i: int) -> tuple[list[int], dict]:
-    """(slots whose volumes meet ``i``'s sweep or vision cone, details). Volumes: :func:`volumes.plausible_volumes`
-    (revealed and reconstructed objects' conservative volumes cut to where the object can be), by voxel centres."""
-    sweep, cone = sweep_and_cone(belief, camera_T_world_cam, i)
+def blockers(belief: Belief, camera: CameraInfo, i: int) -> tuple[list[int], dict]:
+    """(slots to move for ``i``, details). Volumes: :func:`volumes.plausible_volumes` (revealed and reconstructed
+    objects' conservative volumes cut to where the object can be), by voxel centres.
+
+    To move: every object whose volume meets ``i``'s sweep, and every reconstructed object whose volume meets its
+    vision cone. An unreconstructed object that meets only the cone is left where it is (``details["cone_left"]``):
+    ``i`` is fully revealed, so no object truly stands between it and the camera, and an unreconstructed
+    object's volume there is its unseen depth, which moving ``i`` out cannot hit.
+    """
+    sweep, cone = sweep_and_cone(belief, camera, i)
     cons_ws = _centre_sampled(belief)
-    active = np.asarray(belief.models.label) >= 0
-    hit = [int(j) for j in np.flatnonzero(active) if j != i and np.any(cons_ws[j] & (sweep | cone))]
+    codes = np.asarray(order.status_codes(belief.status))
+    active = [int(j) for j in np.flatnonzero(np.asarray(belief.models.label) >= 0) if j != i]
+    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep)]
+    in_cone = [j for j in active if j not in in_sweep and np.any(cons_ws[j] & cone)]
+    hit = in_sweep + [j for j in in_cone if codes[j] == order.RECONSTRUCTED]
     hidden = np.asarray(belief.net_occluded) & sweep & ~cons_ws[i] & ~np.any(cons_ws, axis=0)
-    return hit, {"sweep_voxels": int(sweep.sum()), "cone_voxels": int(cone.sum()), "hidden_in_sweep": int(hidden.sum())}
+    return sorted(hit), {
+        "sweep_voxels": int(sweep.sum()),
+        "cone_voxels": int(cone.sum()),
+        "hidden_in_sweep": int(hidden.sum()),
+        "cone_left": [j for j in in_cone if j not in hit],
+    }
 
 
 def reachable_placements(
@@ -206,7 +259,7 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
     if not 0 <= i < n or int(np.asarray(ctx.belief.models.label)[i]) < 0:
         return _done(ctx, "refused", f"object {i} is not a known object", t0)
     with ctx.timed("pose_generation"):
-        hit, details = blockers(ctx.belief, ctx.env.camera.T_world_cam, i)
+        hit, details = blockers(ctx.belief, ctx.env.camera, i)
     details["blockers"] = list(hit)
     codes = np.asarray(order.status_codes(ctx.belief.status))
     unrec = [j for j in hit if codes[j] != order.RECONSTRUCTED]
@@ -216,8 +269,8 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
     details["moved"] = moved
     for _ in range(len(hit) + 1):  # each round moves one blocker; bounded by the blockers found at the start
         with ctx.timed("pose_generation"):
-            sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera.T_world_cam, i)
-            now, _ = blockers(ctx.belief, ctx.env.camera.T_world_cam, i)
+            sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera, i)
+            now, _ = blockers(ctx.belief, ctx.env.camera, i)
         if not now:
             return _done(ctx, "ok", "" if moved else f"object {i} has no blockers", t0, **details)
         if any(j in moved for j in now):
