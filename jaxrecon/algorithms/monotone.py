@@ -47,6 +47,52 @@ class Tally:
         self.actions += int(r.motions > 0)
 
 
+def start(env: Environment, seed: int, ctx: Planner | None) -> tuple[Planner, Tally]:
+    """The planning context of a run (``ctx``, or ``Planner.create(env, seed)``, which senses once) and a tally
+    that counts the perception of that first sensing."""
+    ctx = Planner.create(env, seed=seed) if ctx is None else ctx
+    tally = Tally()
+    tally.timings_s["perception"] += ctx.timings_s.get("perception", 0.0)
+    return ctx, tally
+
+
+def action_line(label: str, r: PrimitiveResult) -> str:
+    """The log line of one primitive call: ``label: status[: reason] [seconds]``."""
+    return f"{label}: {r.status}{': ' + r.reason if r.reason else ''} [{r.timings_s['total']:.2f} s]"
+
+
+def finish(
+    ctx: Planner,
+    tally: Tally,
+    reason: str,
+    t0: float,
+    say: Callable[[str], None],
+    n_objects: int | None = None,
+) -> AlgorithmResult:
+    """The end of a run, the same success rule for every algorithm: no stop ``reason``, every known object
+    reconstructed, at least ``n_objects`` reconstructed (when given: the baselines know n) and no hideable
+    occlusion left (:func:`volumes.hideable_occluded_m3` at most ``HIDDEN_TOL_M3``). Logs the last line
+    (``t0``: the run's start, ``time.perf_counter()`` seconds)."""
+    b = ctx.belief
+    codes = np.asarray(order.status_codes(b.status))
+    known = np.asarray(b.models.label) >= 0
+    n_rec = int(np.count_nonzero(known & (codes == order.RECONSTRUCTED)))
+    hidden_m3 = volumes.hideable_occluded_m3(b, ctx.floor_band_m)
+    left = [int(j) for j in np.flatnonzero(known & (codes != order.RECONSTRUCTED))]
+    enough = n_objects is None or n_rec >= n_objects
+    success = not reason and not left and enough and hidden_m3 <= HIDDEN_TOL_M3
+    if not reason and not success:
+        if n_objects is None:
+            reason = f"nothing left to try: objects {left} not reconstructed, {hidden_m3 * 1e6:.0f} cm^3 still hidden"
+        else:
+            reason = (
+                f"{n_rec} of {n_objects} objects reconstructed (known, not reconstructed: {left}), "
+                f"{hidden_m3 * 1e6:.0f} cm^3 still hidden"
+            )
+    say(f"done in {time.perf_counter() - t0:.1f} s: {'success' if success else 'failure: ' + reason}")
+    return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason)
+
+
 def run(
     env: Environment,
     *,
@@ -67,9 +113,7 @@ def run(
     """
     say = log or (lambda line: None)
     t0 = time.perf_counter()
-    ctx = Planner.create(env, seed=seed) if ctx is None else ctx
-    tally = Tally()
-    tally.timings_s["perception"] += ctx.timings_s.get("perception", 0.0)
+    ctx, tally = start(env, seed, ctx)
     queue: list[int] = []
     failures = 0
     reason = ""
@@ -88,11 +132,11 @@ def run(
         i = queue[0]
         r = rearrange(ctx, i)
         tally.add(r, rearrangement=True)
-        say(f"rearrange({i}): {r.status}{': ' + r.reason if r.reason else ''} [{r.timings_s['total']:.2f} s]")
+        say(action_line(f"rearrange({i})", r))
         if r.ok:
             r = reconstruct(ctx, i)
             tally.add(r)
-            say(f"reconstruct({i}): {r.status}{': ' + r.reason if r.reason else ''} [{r.timings_s['total']:.2f} s]")
+            say(action_line(f"reconstruct({i})", r))
         if r.ok:
             failures = 0
             queue.remove(i)
@@ -104,14 +148,4 @@ def run(
                 break
     else:
         reason = "pass bound reached"
-    b = ctx.belief
-    codes = np.asarray(order.status_codes(b.status))
-    known = np.asarray(b.models.label) >= 0
-    n_rec = int(np.count_nonzero(known & (codes == order.RECONSTRUCTED)))
-    hidden_m3 = volumes.hideable_occluded_m3(b, ctx.floor_band_m)
-    left = [int(j) for j in np.flatnonzero(known & (codes != order.RECONSTRUCTED))]
-    success = not reason and not left and hidden_m3 <= HIDDEN_TOL_M3
-    if not reason and not success:
-        reason = f"nothing left to try: objects {left} not reconstructed, {hidden_m3 * 1e6:.0f} cm^3 still hidden"
-    say(f"done in {time.perf_counter() - t0:.1f} s: {'success' if success else 'failure: ' + reason}")
-    return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason)
+    return finish(ctx, tally, reason, t0, say)
