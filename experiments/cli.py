@@ -6,7 +6,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 DEFAULT_INSTANCES = Path("..") / "shared" / "benchmarks" / "paper_instances.json"
@@ -21,46 +20,28 @@ def default_instances() -> Path:
     return repo / DEFAULT_INSTANCES
 
 
-def _load(path: str | None):
-    from sims.instances import load_instances
-
-    p = Path(path) if path else default_instances()
-    if not p.exists():
-        raise SystemExit(f"jaxrecon: instance file {p} not found (pass --instances FILE)")
-    return load_instances(p)
-
-
 def cmd_demo(args) -> int:
-    """Render an instance from the paper's camera and write its pictures."""
-    from experiments.pictures import save_observation
-    from sims.world import World
+    """Run one trial (ours on 5-1-1 by default), print its actions and write its record, video and pictures."""
+    from experiments.demo import run_demo
+    from experiments.rerun_log import RerunMissing
+    from experiments.run import RunError
 
-    instances = _load(args.instances)
-    instance = instances.get(args.instance)
-    world = World(instance, instances.shelf, instances.camera)
+    instances = args.instances or str(default_instances())
     try:
-        t0 = time.perf_counter()
-        obs = world.observe(rgb=True)
-        render_s = time.perf_counter() - t0
-        out = Path(args.out)
-        paths = save_observation(obs, out)
-        visible = world.truth.visible_pixels()
-        summary = {
-            "instance": instance.name,
-            "n_objects": instance.n_objects,
-            "level": instance.level,
-            "visible_pixels": [int(v) for v in visible],
-            "hidden_objects": [int(i) for i, v in enumerate(visible) if v == 0],
-            "render_s": render_s,
-            "files": {k: str(v) for k, v in paths.items()},
-        }
-        (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    finally:
-        world.close()
-    print(f"{instance.name}: {instance.n_objects} objects, hidden at the start: {summary['hidden_objects']}")
-    for k, v in paths.items():
-        print(f"  wrote {v}")
-    return 0
+        result = run_demo(
+            instances,
+            instance=args.instance,
+            algorithm=args.algorithm,
+            seed=args.seed,
+            out=args.out,
+            video=not args.no_video,
+            rerun_path=args.rerun,
+            echo=lambda line: print(line, flush=True),
+        )
+    except (RunError, RerunMissing) as e:
+        print(f"jaxrecon: {e}", file=sys.stderr)
+        return 2
+    return 0 if result.success else 1
 
 
 def cmd_generate(args) -> int:
@@ -130,10 +111,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxrecon", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
-    demo = sub.add_parser("demo", help="render an instance and write the camera's pictures")
+    demo = sub.add_parser(
+        "demo",
+        help="run one trial (ours on 5-1-1), print its actions, write summary.json, demo.mp4, reconstruction.png",
+        description="Run one trial under its scenario's timeout, print one line per action and write the trial "
+        "record (summary.json), the camera's video of the robot at work (demo.mp4) and a picture of the "
+        "reconstructed objects (reconstruction.png). Exit code 0 when the trial succeeded, 1 when it failed.",
+    )
     demo.add_argument("--instance", default="5-1-1", help="instance name (default 5-1-1)")
-    demo.add_argument("--instances", default=None, help="instance file (default: the paper's)")
+    demo.add_argument("--instances", default=None, help="instance file or generated:SEED (default: the paper's)")
+    demo.add_argument("--algorithm", default="ours", help="ours, random, greedy or module:function (default ours)")
+    demo.add_argument("--seed", type=int, default=0, help="the trial's seed (default 0)")
     demo.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    demo.add_argument("--no-video", action="store_true", help="do not record the video (frames cost ~8 ms each)")
+    demo.add_argument("--rerun", default=None, metavar="FILE", help="also write a rerun recording (.rrd) to FILE")
     demo.set_defaults(func=cmd_demo)
 
     gen = sub.add_parser("generate", help="generate instances following the paper's distribution")

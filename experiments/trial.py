@@ -26,6 +26,7 @@ import tempfile
 import threading
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 from sims.instances import CameraSpec, Instance, ShelfSpec
@@ -85,6 +86,26 @@ class TrialSpec:
     def key(self) -> tuple[str, str, int]:
         """(instance name, algorithm, seed): what identifies a trial in ``trials.jsonl``."""
         return (self.instance.name, self.algorithm, int(self.seed))
+
+
+@dataclasses.dataclass
+class TrialHooks:
+    """Optional callbacks into a trial that :func:`run_trial` runs in this process (the demo's); they observe the
+    trial and change none of the record's rules. Exceptions they raise propagate, except from ``on_world`` (a
+    setup failure), ``algorithm`` and ``on_action`` (called inside the algorithm: a failure of the algorithm).
+
+    Attributes:
+      algorithm: called with the algorithm's ``run`` function; returns the function to call instead (e.g. one
+        that keeps the algorithm's state, or hands it a wrapped world). None: the algorithm as it is.
+      on_world: called with the world once it is built, before the trial's clock starts.
+      on_action: called with each action line as the algorithm logs it.
+      on_end: called with the world after the algorithm returned or raised, before the world is closed.
+    """
+
+    algorithm: Callable[[Callable], Callable] | None = None
+    on_world: Callable[[object], None] | None = None
+    on_action: Callable[[str], None] | None = None
+    on_end: Callable[[object], None] | None = None
 
 
 def record_key(record: dict) -> tuple[str, str, int]:
@@ -176,11 +197,12 @@ def _count_lines(path: str | None) -> int:
         return sum(1 for line in f if line.startswith(ACTION_PREFIX.encode()))
 
 
-def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None) -> dict:
+def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None, hooks: TrialHooks | None = None) -> dict:
     """Run one trial in this process and return its record (no hard timeout here: see :class:`TrialWorker`).
 
     An algorithm that raises (or cannot be imported, or a world that cannot be built) gives a failed record with
-    the exception in ``failure_reason``; nothing is raised. ``on_start()`` is called when the trial's clock starts.
+    the exception in ``failure_reason``; nothing is raised. ``on_start()`` is called when the trial's clock starts;
+    ``hooks`` (:class:`TrialHooks`) observe the trial.
     """
     from jaxrecon.algorithms import get
     from sims.world import World
@@ -188,17 +210,22 @@ def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None) -> 
     vers = versions_ if versions_ is not None else versions()
     log_file = open(spec.log_path, "a", buffering=1) if spec.log_path else None
     actions = [0]
+    hooks = hooks or TrialHooks()
 
     def log(line: str) -> None:
         actions[0] += 1
         if log_file is not None:
             log_file.write(ACTION_PREFIX + str(line).rstrip("\n") + "\n")
+        if hooks.on_action is not None:
+            hooks.on_action(str(line).rstrip("\n"))
 
     start = None
     try:
         try:
             algorithm = get(spec.algorithm)
             world = World(spec.instance, spec.shelf, spec.camera)
+            if hooks.on_world is not None:
+                hooks.on_world(world)
         except Exception as e:
             return make_record(
                 spec, algorithm_success=False, n_reconstructed=None, actions=0, wall_s=0.0,
@@ -211,6 +238,8 @@ def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None) -> 
             start = time.perf_counter()
             result, error = None, ""
             try:
+                if hooks.algorithm is not None:
+                    algorithm = hooks.algorithm(algorithm)
                 result = algorithm(
                     world, seed=int(spec.seed), n_objects=n_objects, deadline_s=start + spec.timeout_s, log=log
                 )
@@ -220,6 +249,8 @@ def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None) -> 
                     log_file.write("# " + traceback.format_exc().replace("\n", "\n# ") + "\n")
             wall_s = time.perf_counter() - start
             collisions = [c.to_json() for c in world.audit.collisions]
+            if hooks.on_end is not None:
+                hooks.on_end(world)
         finally:
             world.close()
         if not error:

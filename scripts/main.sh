@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Set up (or refresh) the virtual environment, then run the main job: `jaxrecon demo`.
-# Arguments are passed to `jaxrecon demo` (e.g. --instance 5-2-3 --out out/demo).
+# Set up (or refresh) the virtual environment, then run the main job: `jaxrecon demo`, one trial of ours on
+# instance 5-1-1 (about 2 minutes on 2 CPU cores) that prints one line per action and writes out/demo/
+# summary.json (the trial record), demo.mp4 (the camera's video) and reconstruction.png.
+# Arguments are passed to `jaxrecon demo` (e.g. --instance 5-2-3 --seed 1 --out out/x --rerun out/x/run.rrd).
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 bash "$root/scripts/setup.sh"

@@ -15,7 +15,8 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   "$venv/bin/python" -m pip install -qq --upgrade pip
   # The CPU build of torch, before anything that depends on torch can ask for another.
   "$venv/bin/python" -m pip install -qq "torch==2.13.0"
-  "$venv/bin/python" -m pip install -qq -e "$root[test]"
+  # test: the test suite; demo: what `jaxrecon demo` (scripts/main.sh) needs for its video and pictures.
+  "$venv/bin/python" -m pip install -qq -e "$root[test,demo]"
   echo "$want" > "$stamp"
 fi
 # Debian packages the renderer needs (EGL/Mesa for headless MuJoCo rendering).

@@ -164,3 +164,20 @@ class CameraRenderer:
             mujoco.mjr_readPixels(self._rgb, None, self._rect, self._context)
             image = np.flipud(self._rgb).copy()
         return np.ascontiguousarray(depth), np.ascontiguousarray(seg), image
+
+    def render_rgb(self, data: mujoco.MjData, shadows: bool = False) -> np.ndarray:
+        """(H, W, 3) uint8 lit colour image of the current state only (no depth or segmentation pass), for
+        videos; ``shadows`` off by default (cheaper)."""
+        if self._context is None:
+            raise RuntimeError("render called after close")
+        self._gl.make_current()
+        scene = self._scene
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
+        flags = scene.flags.copy()
+        scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
+        try:
+            mujoco.mjr_render(self._rect, scene, self._context)
+            mujoco.mjr_readPixels(self._rgb, None, self._rect, self._context)
+        finally:
+            np.copyto(scene.flags, flags)
+        return np.flipud(self._rgb).copy()

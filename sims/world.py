@@ -4,7 +4,9 @@
 kinematically (no dynamics): the path is interpolated in joint space in steps of at most
 ``MAX_TCP_STEP_M`` of tcp travel and ``MAX_JOINT_STEP_RAD`` per joint, a held object follows
 the tcp rigidly, and at every step the audit records each contact of the robot or the held
-object (penetration >= ``CONTACT_DEPTH_M``) with anything but the suction contact.
+object (penetration >= ``CONTACT_DEPTH_M``) with anything but the suction contact. On request
+(:meth:`World.record_frames`, off by default) execution also renders the camera's colour image every
+k steps, for videos.
 
 Ground truth (object poses and shapes, visibility, the audit) is reached through
 ``World.truth`` and ``World.audit``: for experiments and tests, never for a planner.
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 
 import mujoco
 import numpy as np
@@ -179,6 +182,7 @@ class World:
         self.audit = Audit()
         self.truth = GroundTruth(self)
         self._robot_info = None
+        self._frame_hook: tuple[Callable[[np.ndarray, int], None], int, bool] | None = None
         self._set_q(Q_HOME if q0 is None else np.asarray(q0, float))
         mujoco.mj_camlight(m, self.data)
 
@@ -221,6 +225,28 @@ class World:
         depth, seg, image = self._renderer.render(self.data, rgb=rgb)
         return Observation(depth_m=depth, seg=seg, q=self.q, held_object=self.held, camera=self.camera, rgb=image)
 
+    def render_rgb(self, shadows: bool = False) -> np.ndarray:
+        """(H, W, 3) uint8 colour image of the camera's view now (one lit pass, no depth or segmentation)."""
+        if self._renderer is None:
+            self._renderer = CameraRenderer(self.model, CAMERA_NAME, self.camera_spec.width, self.camera_spec.height)
+        return self._renderer.render_rgb(self.data, shadows=shadows)
+
+    def record_frames(
+        self, callback: Callable[[np.ndarray, int], None] | None, every_n_steps: int = 1, shadows: bool = False
+    ) -> None:
+        """Call ``callback(rgb, step)`` with the camera's colour image (:meth:`render_rgb`) after every
+        ``every_n_steps``-th execution step (``step``: the world's global step count, ``audit.steps``) during
+        :meth:`execute`. ``None`` stops it; off by default, when execution renders nothing.
+
+        Frames are rendered inside :meth:`execute`, so their cost (a few ms each) counts in execution time.
+        """
+        if callback is None:
+            self._frame_hook = None
+            return
+        if int(every_n_steps) < 1:
+            raise ValueError(f"every_n_steps: must be >= 1, got {every_n_steps}")
+        self._frame_hook = (callback, int(every_n_steps), bool(shadows))
+
     def close(self) -> None:
         """Free the renderer's GL resources (the world stays usable; it renders anew on demand)."""
         if self._renderer is not None:
@@ -254,6 +280,9 @@ class World:
                     steps += 1
                     self.audit.steps += 1
                     self._audit_step(motion_index, motion.label)
+                    if self._frame_hook is not None and self.audit.steps % self._frame_hook[1] == 0:
+                        callback, _, shadows = self._frame_hook
+                        callback(self.render_rgb(shadows), self.audit.steps)
             for ev in events.get(k, ()):
                 try:
                     if ev.kind == "attach":
