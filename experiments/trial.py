@@ -189,12 +189,23 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}{where}"
 
 
+#: An action line of a reconstruction that succeeded (``jaxrecon.algorithms.monotone.action_line``).
+_RECONSTRUCTED_LINE = re.compile(rb"^" + re.escape(ACTION_PREFIX.encode()) + rb"reconstruct\(\d+\): ok\b")
+
+
 def _count_lines(path: str | None) -> int:
     """Action lines in a log file; 0 when it does not exist."""
+    return _log_counts(path)[0]
+
+
+def _log_counts(path: str | None) -> tuple[int, int]:
+    """(action lines, successful ``reconstruct(i)`` lines) in a log file; (0, 0) when it does not exist. What a
+    killed trial's record keeps of its progress."""
     if not path or not os.path.exists(path):
-        return 0
+        return 0, 0
     with open(path, "rb") as f:
-        return sum(1 for line in f if line.startswith(ACTION_PREFIX.encode()))
+        lines = [line for line in f if line.startswith(ACTION_PREFIX.encode())]
+    return len(lines), sum(1 for line in lines if _RECONSTRUCTED_LINE.match(line))
 
 
 def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None, hooks: TrialHooks | None = None) -> dict:
@@ -402,9 +413,10 @@ class TrialWorker:
         self._kill()
         wall_s = 0.0 if started is None else time.monotonic() - started
         self.spec = None
+        actions, reconstructed = _log_counts(spec.log_path)
         return make_record(
-            spec, algorithm_success=False, n_reconstructed=None, actions=_count_lines(spec.log_path),
-            wall_s=wall_s, failure_reason=reason,
+            spec, algorithm_success=False, n_reconstructed=reconstructed if spec.log_path else None,
+            actions=actions, wall_s=wall_s, failure_reason=reason,
         )  # fmt: skip
 
     def _kill(self) -> None:

@@ -490,6 +490,24 @@ class GroundTruth:
             for i, o in enumerate(w.instance.objects)
         )
 
+    def interior_points(self, i: int, inset_m: float, step_m: float = 0.003) -> np.ndarray:
+        """(N, 3) world points on a ``step_m`` lattice inside object ``i`` at its current pose (held or not), at
+        least ``inset_m`` from its surface (boxes and cylinders; meshes raise ValueError), metres."""
+        o = self._w.instance.objects[i]
+        if o.shape == "box":
+            h = np.asarray(o.size, np.float64) / 2 - inset_m
+            axes = [np.arange(-a, a + 1e-9, step_m) for a in h]
+            local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        elif o.shape == "cylinder":
+            r, hz = o.radius - inset_m, o.height / 2 - inset_m
+            xy = np.arange(-r, r + 1e-9, step_m)
+            local = np.stack(np.meshgrid(xy, xy, np.arange(-hz, hz + 1e-9, step_m), indexing="ij"), -1).reshape(-1, 3)
+            local = local[np.hypot(local[:, 0], local[:, 1]) <= r]
+        else:
+            raise ValueError(f"interior_points: object {i} is a {o.shape!r}; only boxes and cylinders")
+        T = self.object_poses()[i]
+        return local @ T[:3, :3].T + T[:3, 3]
+
     def visible_pixels(self) -> np.ndarray:
         """(n,) number of pixels of each object in the camera image now."""
         obs = self._w.observe()

@@ -8,7 +8,9 @@ import time
 import numpy as np
 
 from jaxrecon.algorithms import TIMING_KEYS, get
+from jaxrecon.perception import volumes
 from jaxrecon.planning.grasping import receding_boxes
+from jaxrecon.planning.primitives import Planner
 from sims.world import World
 
 
@@ -37,13 +39,41 @@ def test_receding_boxes_are_those_a_lift_and_a_pull_cannot_approach():
         assert receding == (k in (0, 1, 3, 4)), k
 
 
+def _outside(belief, slot: int, mask: np.ndarray, pts: np.ndarray) -> int:
+    """How many world points (N, 3) fall outside ``mask`` on ``slot``'s grid (or outside the grid)."""
+    g = belief.models.grid
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    idx = np.floor(((pts - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
+    inside = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
+    k = idx[inside]
+    return int(np.count_nonzero(~inside) + np.count_nonzero(~mask[k[:, 0], k[:, 1], k[:, 2]]))
+
+
 def test_ours_reconstructs_every_object_of_5_1_1_without_collisions(paper):
+    """Also: after every action, each object the belief knows lies inside its plausible volume (the one the
+    checker and the sweeps use) up to the checker's 5 mm margin (the TSDF's surface voxels are decided at their
+    centres, so up to about half a voxel of surface can read as free)."""
     lines: list[str] = []
+    misses: list[tuple] = []
     with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+
+        def log(line: str) -> None:
+            lines.append(line)
+            b = ctx.belief
+            vols = volumes.plausible_volumes(b)
+            for oid in range(world.instance.n_objects):
+                slots = np.flatnonzero(np.asarray(b.models.label) == oid)
+                if len(slots):
+                    n = _outside(b, int(slots[0]), vols[slots[0]], world.truth.interior_points(oid, 0.005))
+                    if n:
+                        misses.append((line, oid, n))
+
         t0 = time.perf_counter()
-        r = get("ours")(world, seed=0, deadline_s=t0 + paper.timeout_for(world.instance), log=lines.append)
+        r = get("ours")(world, seed=0, deadline_s=t0 + paper.timeout_for(world.instance), log=log, ctx=ctx)
         assert world.audit.collisions == []
         assert world.held is None
+    assert misses == []
     assert r.success, (r.failure_reason, lines)
     assert r.n_reconstructed == 5 and r.remaining_occluded_m3 == 0.0
     assert r.actions >= 5 and set(r.timings_s) == set(TIMING_KEYS) and set(r.calls) == set(TIMING_KEYS)

@@ -284,3 +284,38 @@ def test_a_held_objects_grid_follows_the_given_pose_from_the_first_held_frame(pa
     assert bool(held.moved[i]) and not bool(belief.moved[i])
     seen_before = np.asarray(belief.models.weight[i]) > 0
     assert np.all(np.asarray(held.models.weight[i])[seen_before] > 0)  # nothing it had seen was dropped
+
+
+def test_a_new_slot_starts_from_the_space_earlier_frames_saw_empty(paper):
+    """Object 0 of 5-1-1 is hidden behind object 1. Frame 1 sees the scene; frame 2 sees it with object 1 moved
+    aside, so object 0 appears. Its new grid starts observed-empty where frame 1 saw the workspace empty (one
+    voxel deep), so its conservative volume is smaller than a grid first seen in frame 2 alone, and the true
+    object still lies inside it."""
+    inst = paper.get("5-1-1")
+    objs = list(inst.objects)
+    objs[1] = dataclasses.replace(objs[1], position=(0.028, -0.17, objs[1].position[2]))
+    moved = dataclasses.replace(inst, objects=tuple(objs))
+    with World(inst, paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        b1 = perceive(init_belief(config), world.observe())
+    with World(moved, paper.shelf, paper.camera) as world:
+        obs2 = world.observe()
+        assert world.truth.visible_pixels()[0] > 0
+        inside = world.truth.interior_points(0, 0.005)
+    assert int(np.asarray(b1.models.label)[0]) < 0  # not seen in frame 1
+    b2 = perceive(b1, obs2)
+    alone = perceive(init_belief(config), obs2)
+    cons2 = np.asarray(volumes.conservative(b2.models))[0]
+    cons_alone = np.asarray(volumes.conservative(alone.models))[0]
+    np.testing.assert_allclose(b2.models.T_world_grid[0], alone.models.T_world_grid[0])
+    assert cons2.sum() < 0.9 * cons_alone.sum(), (cons2.sum(), cons_alone.sum())
+    assert not (cons2 & ~cons_alone).any()  # only removes
+    g = b2.models.grid
+    T = np.asarray(b2.models.T_world_grid[0], np.float64)
+    idx = np.floor(((inside - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
+    assert cons2[idx[:, 0], idx[:, 1], idx[:, 2]].all()
+    # What was inherited lay one voxel deep inside frame 1's free space.
+    gained = cons_alone & ~cons2
+    free1 = ~np.asarray(b1.net_occluded)
+    pts = grid_centres_world(b2, 0)[gained]
+    assert workspace_lookup(b1, free1, pts).all()

@@ -57,6 +57,24 @@ def test_rearrange_of_an_unblocked_object_is_ok_without_motion(scene):
     assert world.audit.motions == n
 
 
+def test_no_primitive_starts_while_the_robot_holds_an_object(scene):
+    """After a recovery that failed, the robot may still hold an object; every primitive plans with an empty cup,
+    so each refuses (nothing moves) until the held object is dealt with."""
+    from jaxrecon.planning.grasping import GraspConfig, pick
+
+    world, ctx = scene
+    n = world.audit.motions
+    ctx.held_slot = 2
+    try:
+        for r in (reconstruct(ctx, 0), rearrange(ctx, 0)):
+            assert r.status == "refused" and "holds object 2" in r.reason, r.reason
+        p, why = pick(ctx, 0, GraspConfig())
+        assert p is None and "holds object 2" in why
+    finally:
+        ctx.held_slot = None
+    assert world.audit.motions == n
+
+
 def test_unseen_surface_counts_unseen_voxels_next_to_observed_empty_space(scene):
     from jaxrecon.perception import volumes
     from jaxrecon.planning.primitives import unseen_surface_count

@@ -48,7 +48,8 @@ FAKES = textwrap.dedent(
 
 
     def sleepy(env, *, seed, n_objects=None, deadline_s=None, log=None):
-        log("reconstruct 0")
+        log("reconstruct(0): ok [0.10 s]")
+        log("reconstruct(1): failed: something [0.10 s]")
         time.sleep(120)  # ignores its deadline: the runner must kill it
         return _result()
 
@@ -133,7 +134,8 @@ def test_a_trial_past_its_timeout_is_killed_and_recorded_and_the_sweep_goes_on(s
     _, records, _ = sweep
     r = records["sleepy"]
     assert not r["success"] and r["failure_reason"].startswith("timeout"), r["failure_reason"]
-    assert r["wall_s"] >= 250 * SCALE and r["actions"] == 1 and r["n_reconstructed"] is None
+    assert r["wall_s"] >= 250 * SCALE and r["actions"] == 2
+    assert r["n_reconstructed"] == 1  # read from its log: the successful reconstruct lines
     assert len(records) == 5  # the other trials ran
 
 

@@ -137,6 +137,9 @@ def run(
             r = reconstruct(ctx, i)
             tally.add(r)
             say(action_line(f"reconstruct({i})", r))
+        if ctx.held_slot is not None:  # a failed recovery: no primitive may start while something is held
+            reason = f"the robot still holds object {ctx.held_slot} after a failed recovery; last: {r.reason}"
+            break
         if r.ok:
             failures = 0
             queue.remove(i)

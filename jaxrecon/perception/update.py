@@ -80,8 +80,12 @@ def _grow_shift(lo: jax.Array, hi: jax.Array, centre: jax.Array, config: Percept
     return jnp.where(fits & jnp.isfinite(shift), shift, 0.0).astype(jnp.int32)
 
 
-def _activate_new(models: tsdf.ObjectModels, counts, lo, hi, config: PerceptionConfig) -> tsdf.ObjectModels:
-    """Give every newly seen object a slot: its grid placed around its visible points, unobserved."""
+def _activate_new(
+    models: tsdf.ObjectModels, counts, lo, hi, config: PerceptionConfig, net_occluded=None
+) -> tsdf.ObjectModels:
+    """Give every newly seen object a slot: its grid placed around its visible points, unobserved except where
+    earlier frames saw it empty (:func:`_deep_free`, from their ``net_occluded`` (X, Y, Z) when given; this
+    frame is fused next)."""
     n = config.n_max
     new = (counts > 0) & (models.label < 0)
     eye = jnp.eye(4, dtype=jnp.float32)
@@ -91,10 +95,42 @@ def _activate_new(models: tsdf.ObjectModels, counts, lo, hi, config: PerceptionC
 
     def reset(args):
         tsdf_v, weight = args
-        return jnp.where(new[:, None, None, None], 1.0, tsdf_v), jnp.where(new[:, None, None, None], 0.0, weight)
+        fresh = new[:, None, None, None]
+        tsdf_v, weight = jnp.where(fresh, 1.0, tsdf_v), jnp.where(fresh, 0.0, weight)
+        if net_occluded is None:
+            return tsdf_v, weight
+        free = fresh & _deep_free(net_occluded, T, config)
+        return tsdf_v, jnp.where(free, 1.0, weight)  # observed empty: tsdf 1 with a weight of one observation
 
     tsdf_v, weight = jax.lax.cond(jnp.any(new), reset, lambda a: a, (models.tsdf, models.weight))
     return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T, label=label)
+
+
+def _deep_free(net_occluded, T_world_grid, config: PerceptionConfig):
+    """(n_max, X, Y, Z) bool: object-grid voxels (grids at ``T_world_grid`` (n_max, 4, 4)) whose centres lie in a
+    workspace voxel that was observed free, and so were its 26 neighbours.
+
+    A never-seen object never moved, so it never stood in space observed free; the workspace's free labels are
+    exact to about one voxel at silhouettes (:mod:`occlusion`), hence the one-voxel erosion. A new slot's grid
+    starts from this instead of all-unobserved: what the frames before its first sight saw empty."""
+    ws = config.workspace
+    blocked = jnp.asarray(net_occluded, bool)
+    for axis in range(3):  # dilate by one voxel along each axis (a 3x3x3 cube), no wrap-around
+        n_ax = blocked.shape[axis]
+        pad = jnp.pad(blocked, [(1, 1) if a == axis else (0, 0) for a in range(3)], constant_values=True)
+        blocked = (
+            jax.lax.slice_in_dim(pad, 0, n_ax, axis=axis)
+            | jax.lax.slice_in_dim(pad, 1, n_ax + 1, axis=axis)
+            | jax.lax.slice_in_dim(pad, 2, n_ax + 2, axis=axis)
+        )
+    centres = config.object_grid.centres()
+
+    def one(T):
+        idx, inside = ws.index_of(centres @ T[:3, :3].T + T[:3, 3])
+        idx = jnp.clip(idx, 0, jnp.asarray(ws.shape) - 1)
+        return inside & ~blocked[idx[..., 0], idx[..., 1], idx[..., 2]]
+
+    return jax.vmap(one)(T_world_grid)
 
 
 @jax.jit
@@ -151,7 +187,7 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
     )
     in_front, flags, counts = order._cues(depth_m, seg, support, n_max=cfg.n_max, depth_eps_m=cfg.depth_eps_m)
     status = order._update(belief.status, in_front, flags, counts)
-    models = _activate_new(models, counts, lo, hi, cfg)
+    models = _activate_new(models, counts, lo, hi, cfg, belief.net_occluded)  # what the frames before saw
     models = tsdf.fuse_models(models, camera, depth_m, seg)
     return dataclasses.replace(
         belief,

@@ -182,38 +182,49 @@ def hideable_occluded_m3(belief: Belief, floor_band_m: float = 0.0, shell_m: flo
     return float(jnp.count_nonzero(hideable_occluded(belief, floor_band_m, shell_m))) * v**3
 
 
+def surface_evidence(models: ObjectModels) -> jax.Array:
+    """(B, X, Y, Z) bool: observed voxels within one truncation distance of an observed surface (``tsdf < 1``),
+    on active slots' grids: the optimistic voxels and the positive band in front of the surface. With a one-voxel
+    truncation a surface can show only as that band (a voxel centre a hair in front of it), never as
+    ``tsdf <= 0``."""
+    active = (models.label >= 0)[:, None, None, None]
+    return active & (models.weight > 0) & (models.tsdf < 1.0)
+
+
 def behind_observed(belief: Belief, slot: int) -> np.ndarray:
     """(X, Y, Z) bool grid mask of where ``slot``'s object can be under the paper's extraction condition.
 
     ASSUMPTION (the paper's appendix: objects are convex and lie in the sweep of their visible surface along
     -x): every point of the object has an observed surface point of it in front, along -x. So a grid voxel can
-    hold part of the object only if its (y, z) row (grown by one voxel in y and z) holds an observed (optimistic)
-    voxel at or in front of it, with one voxel of slack at the front. The cut removes the unseen voxels of the
-    object's grid that only other objects' shadows hide (its grid is wider than the object).
+    hold part of the object only if its (y, z) row (grown by one voxel in y and z) holds observed surface
+    evidence (:func:`surface_evidence`) at or in front of it, with one voxel of slack at the front. The cut
+    removes the unseen voxels of the object's grid that only other objects' shadows hide (its grid is wider
+    than the object).
 
     The mask lives in the grid frame, which is world-aligned when the slot is created (grid x is the world's x
-    of the first view) and moves rigidly with the object; observations only add observed surface. So the mask
-    stays valid after the object is moved or turned."""
-    opt = np.asarray(optimistic(belief.models))[slot]
-    return np.arange(opt.shape[0])[:, None, None] >= _front_index(opt)[None]
+    of the first view) and moves rigidly with the object; observations only add evidence. So the mask stays
+    valid after the object is moved or turned."""
+    near = np.asarray(surface_evidence(belief.models))[slot]
+    return np.arange(near.shape[0])[:, None, None] >= _front_index(near, slack=1)[None]
 
 
-def _front_index(opt: np.ndarray) -> np.ndarray:
-    """(Y, Z) int: per grid row, one voxel in front of its first observed voxel (rows grown by one in y and z);
-    X for rows never observed."""
-    grown = opt.copy()
+def _front_index(evidence: np.ndarray, slack: int) -> np.ndarray:
+    """(Y, Z) int: per grid row, ``slack`` voxels in front of its first ``evidence`` voxel (rows grown by one in y
+    and z); X for rows without evidence."""
+    grown = evidence.copy()
     for axis in (1, 2):
-        grown |= np.roll(opt, 1, axis) | np.roll(opt, -1, axis)  # wrap-around only adds (keeps more)
-    return np.where(grown.any(axis=0), np.argmax(grown, axis=0) - 1, opt.shape[0])
+        grown |= np.roll(evidence, 1, axis) | np.roll(evidence, -1, axis)  # wrap-around only adds (keeps more)
+    return np.where(grown.any(axis=0), np.argmax(grown, axis=0) - slack, evidence.shape[0])
 
 
 def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
-    """(Y, Z) int grid x index from which :func:`behind_observed` keeps each row (X: none), or None when the
-    slot's grid is not axis-aligned with the world."""
+    """(Y, Z) int grid x index of each row's observed front (X: none), or None when the slot's grid is not
+    axis-aligned with the world: the first voxel of surface evidence (:func:`surface_evidence`, rows grown by
+    one in y and z). Behind its low face, a point of the row that is object has object all the way to it."""
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
     if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
         return None
-    return _front_index(np.asarray(optimistic(belief.models))[slot])
+    return _front_index(np.asarray(surface_evidence(belief.models))[slot], slack=0)
 
 
 def plausible_volumes(belief: Belief) -> np.ndarray:

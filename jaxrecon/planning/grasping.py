@@ -144,6 +144,8 @@ def pick(
     ``fail_after_attach`` (testing only) fails on purpose right after the attach. ``sweep_checked``: the caller
     already found ``primitives.extraction_problem`` empty for this belief and configuration (not repeated).
     """
+    if ctx.held_slot is not None:  # planning below assumes an empty cup
+        return None, f"the robot holds object {ctx.held_slot}"
     b = ctx.belief
     face = grasp_point(b, i)
     if face is None:
@@ -236,11 +238,16 @@ def receding_boxes(boxes: np.ndarray, lo: np.ndarray, hi: np.ndarray, lift_m: fl
 def _check_for_extraction(ctx: Planner, p: Pick) -> None:
     """Configure the checker for the lift and the extraction (and their reverses) of the held ``p.slot``: the held
     volume against the shelf boxes it may approach and the robot only; its sweep against belief obstacles was
-    checked by ``primitives.extraction_problem`` before the pick (see :mod:`jaxrecon.planning.primitives`)."""
+    checked by ``primitives.extraction_problem`` before the pick (see :mod:`jaxrecon.planning.primitives`).
+
+    The belief obstacles leave out the held object's volume at its rest pose (where the pick found it and the
+    put-back returns it), as they did when the pull started: the object itself stands there at the ends of
+    these lines, and while it is out in front of the camera it hides its own former place from view."""
     everything = np.ones(ctx.belief.config.workspace.shape, bool)
+    T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
     ctx.checker.update(
-        ctx.belief, held_slot=p.slot, T_tcp_grid=ctx.T_tcp_grid, held_exempt=everything,
-        held_ignore_boxes=p.ignore_boxes,
+        set_grid_pose(ctx.belief, p.slot, T_rest), held_slot=p.slot, T_tcp_grid=ctx.T_tcp_grid,
+        held_exempt=everything, held_ignore_boxes=p.ignore_boxes,
     )  # fmt: skip
 
 

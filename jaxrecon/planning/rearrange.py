@@ -41,7 +41,7 @@ from jaxrecon.planning.primitives import (
     tcp_pose,
     workspace_cons,
 )
-from jaxrecon.planning.sensing import _done, _reset, go_home, settle
+from jaxrecon.planning.sensing import _done, _reset, go_home, holding, settle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +63,8 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
 
     sweep: the space in front of ``i`` along -x, at rest and lifted by ``lift_m`` (the union): per (y, z) row
       of ``i``'s plausible volume (:func:`volumes.plausible_volumes`, resampled to workspace voxels by their
-      centres), the voxels in front of the row's observed front (:func:`_row_fronts`). Behind it, the row is
+      centres), the voxels in front of the row's observed front (:func:`_row_fronts`, from
+      :func:`volumes.surface_evidence`). Behind it, the row is
       the object's own space when it is pulled out, as in ``primitives.extraction_problem``.
     cone: the vision cone, the workspace voxels that some line of sight from the camera to an observed
       (optimistic) voxel of ``i`` passes through in front of it (:func:`vision_cone`).
@@ -72,7 +73,8 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
     vol = _centre_sampled(belief)[i]
     seen = np.asarray(volumes.in_workspace(belief.models, volumes.optimistic(belief.models), ws, cover=True))[i]
     k = math.ceil(lift_m / ws.voxel_m - 1e-9)
-    front = _row_fronts(vol, seen)
+    near = np.asarray(volumes.in_workspace(belief.models, volumes.surface_evidence(belief.models), ws, cover=True))
+    front = _row_fronts(vol, near[i])
     lifted = np.full_like(front, -1)
     lifted[:, k:] = front[:, :-k]
     x = np.arange(vol.shape[0])[:, None, None]
@@ -83,7 +85,7 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
 
 def _row_fronts(vol: np.ndarray, seen: np.ndarray) -> np.ndarray:
     """(Y, Z) int: per (y, z) row of ``vol`` (X, Y, Z bool), the last x index of the space in front of it: one
-    voxel in front of the row's first ``seen`` voxel (rows grown by one in y and z, as
+    voxel in front of the row's first ``seen`` voxel (surface evidence) (rows grown by one in y and z, as
     :func:`volumes.observed_front_index`), or of its first ``vol`` voxel if that is nearer; -1 for rows
     without volume."""
     grown = _grow_yz(seen)
@@ -256,6 +258,8 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
     _reset(ctx)
     i = int(i)
     n = ctx.belief.config.n_max
+    if holding(ctx):
+        return _done(ctx, "refused", holding(ctx), t0)
     if not 0 <= i < n or int(np.asarray(ctx.belief.models.label)[i]) < 0:
         return _done(ctx, "refused", f"object {i} is not a known object", t0)
     with ctx.timed("pose_generation"):

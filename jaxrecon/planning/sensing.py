@@ -63,6 +63,14 @@ def _reset(ctx: Planner) -> None:
     ctx.motions = 0
 
 
+def holding(ctx: Planner) -> str:
+    """Why no primitive may start now ("" if none): the robot holds an object (a recovery that failed). Every
+    primitive plans with nothing held, so it refuses instead."""
+    if ctx.held_slot is not None:
+        return f"the robot holds object {ctx.held_slot}"
+    return ""
+
+
 def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig) -> tuple[np.ndarray | None, str, int]:
     """(path to the best reachable, collision-free candidate by info gain, why not, its gain)."""
     b, kin = ctx.belief, ctx.kin
@@ -114,7 +122,7 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
     t0 = time.perf_counter()
     _reset(ctx)
     i = int(i)
-    why = refusal(ctx.belief, i)
+    why = holding(ctx) or refusal(ctx.belief, i)
     if not why:
         face = grasp_point(ctx.belief, i)
         if face is None:
