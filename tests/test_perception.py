@@ -319,3 +319,23 @@ def test_a_new_slot_starts_from_the_space_earlier_frames_saw_empty(paper):
     free1 = ~np.asarray(b1.net_occluded)
     pts = grid_centres_world(b2, 0)[gained]
     assert workspace_lookup(b1, free1, pts).all()
+
+
+@pytest.mark.parametrize("name", ["5-2-2", "5-3-4", "8-2-5", "8-3-1", "11-2-3", "11-3-7"])
+def test_every_object_lies_in_its_plausible_volume_after_the_first_view(paper, name):
+    """The planner's volumes (``volumes.plausible_volumes``: revealed objects cut behind their observed fronts,
+    partly seen ones less what other objects were observed to fill) hold every seen object more than 7 mm inside
+    its surface; a never-seen object lies in never-observed-free space. (Side faces seen at a grazing angle are
+    placed up to about 7 mm off: a pixel spans centimetres along them. The checker keeps 5 mm plus the cover of
+    the volumes by 1 cm workspace voxels.)"""
+    with World(paper.get(name), paper.shelf, paper.camera) as world:
+        belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
+        vols = volumes.plausible_volumes(belief)
+        labels = np.asarray(belief.models.label)
+        for oid in range(world.instance.n_objects):
+            pts = world.truth.interior_points(oid, 0.007)
+            slots = np.flatnonzero(labels == oid)
+            if len(slots):
+                assert model_lookup(belief, vols[slots[0]], int(slots[0]), pts).all(), (name, oid)
+            else:
+                assert workspace_lookup(belief, np.asarray(belief.net_occluded), pts).all(), (name, oid)

@@ -229,10 +229,54 @@ def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
 
 def plausible_volumes(belief: Belief) -> np.ndarray:
     """(n_max, X, Y, Z) grid masks: each revealed or reconstructed object's conservative volume (in the shelf)
-    cut to :func:`behind_observed` (moved or not: the cut lives in the grid frame); the others' conservative
-    volumes unchanged."""
+    cut to :func:`behind_observed` (moved or not: the cut lives in the grid frame); the others' (partly seen)
+    conservative volumes less the voxels another object was observed to fill (:func:`_minus_observed_others`)."""
     cons = np.array(conservative_in_shelf(belief))
     codes = np.asarray(order.status_codes(belief.status))
     for s in np.flatnonzero(codes >= order.REVEALED):
         cons[s] &= behind_observed(belief, int(s))
+    active = np.asarray(belief.models.label) >= 0
+    for s in np.flatnonzero(active & (codes < order.REVEALED)):
+        _minus_observed_others(belief, cons, int(s))
     return cons
+
+
+#: Grid voxels behind a row's first surface evidence that :func:`_claimed` gives to its object: with a one-voxel
+#: truncation the evidence lies at most a voxel in front of the surface, so these reach 6-12 mm into the object.
+FRONT_CLAIM_VOXELS = 2
+
+
+def _claimed(models: ObjectModels) -> np.ndarray:
+    """(B, X, Y, Z) bool: the voxels each slot was observed to fill: its optimistic voxels and, per grid row
+    along x, the first surface-evidence voxel (:func:`surface_evidence`) and the :data:`FRONT_CLAIM_VOXELS`
+    behind it. ASSUMPTION: objects are at least 2 cm deep (the benchmark's are at least 3 cm)."""
+    opt = np.asarray(optimistic(models))
+    ev = np.asarray(surface_evidence(models))
+    first = np.where(ev.any(axis=1), np.argmax(ev, axis=1), -10 * ev.shape[1])  # (B, Y, Z)
+    x = np.arange(ev.shape[1])[None, :, None, None]
+    return opt | ((x >= first[:, None]) & (x <= first[:, None] + FRONT_CLAIM_VOXELS))
+
+
+def _minus_observed_others(belief: Belief, cons: np.ndarray, slot: int) -> None:
+    """Clear (in place) the voxels of ``cons[slot]`` whose centres fall in voxels another active slot was observed
+    to fill (:func:`_claimed`). ASSUMPTION: objects do not overlap, and observed voxels lie within about one voxel
+    of their object (:mod:`tsdf`; the benchmark's objects stand at least 1.5 cm apart). A partly seen object's
+    never-observed grid otherwise spans the objects in front of it that hide it."""
+    m = belief.models
+    g = m.grid
+    ids = np.argwhere(cons[slot])
+    if len(ids) == 0:
+        return
+    T = np.asarray(m.T_world_grid[slot], np.float64)
+    pts = (np.asarray(g.origin_m) + (ids + 0.5) * g.voxel_m) @ T[:3, :3].T + T[:3, 3]
+    opt = _claimed(m)
+    for k in np.flatnonzero(np.asarray(m.label) >= 0):
+        if k == slot or not opt[k].any():
+            continue
+        Tk = np.asarray(m.T_world_grid[k], np.float64)
+        idx = np.floor(((pts - Tk[:3, 3]) @ Tk[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
+        inside = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
+        hit = np.zeros(len(pts), bool)
+        j = idx[inside]
+        hit[inside] = opt[k][j[:, 0], j[:, 1], j[:, 2]]
+        cons[slot][tuple(ids[hit].T)] = False

@@ -94,13 +94,14 @@ def walk(ctx: Planner, qs: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: f
     return r.q, np.asarray(r.complete)
 
 
-def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160) -> np.ndarray | None:
+def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None) -> np.ndarray | None:
     """An end configuration at ``T_end``, free under the checker as configured, from which the straight chain
     end -> touch -> lift -> out is kinematically continuous and whose lift -> out walk keeps the robot clear of
     the shelf and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the
     lifted pose from random seeds, keep the solutions whose walk reaches ``T_out``, walk them to ``T_touch``
     and on to ``T_end`` (all walks batched); nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
-    placement, the retreat's end."""
+    placement, the retreat's end. ``end_walk_free`` ((M, 7) configurations -> (M,) bool), when given, must
+    also accept every configuration of the touch -> end walk (a filter: the executed line is checked again)."""
     kin = ctx.kin
     seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
     with ctx.timed("ik"):
@@ -111,7 +112,7 @@ def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160) -> n
     touch, ok = walk(ctx, q_lift, T_lift, T_touch)
     q_lift, out, touch = q_lift[ok], out[ok], touch[ok]
     end, ok = walk(ctx, touch[:, -1], T_touch, T_end)
-    cands, out = end[ok, -1], out[ok]
+    cands, out, walks = end[ok, -1], out[ok], end[ok]
     if len(cands) == 0:
         return None
     with ctx.timed("motion_planning"):
@@ -119,6 +120,10 @@ def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160) -> n
         if free.any():
             walked = ctx.checker.check(out[free].reshape(-1, kin.dof)).shelf_or_self.reshape(int(free.sum()), -1)
             free[np.flatnonzero(free)[walked.any(axis=1)]] = False
+        if end_walk_free is not None and free.any():
+            idx = np.flatnonzero(free)
+            good = np.asarray(end_walk_free(walks[idx].reshape(-1, kin.dof))).reshape(len(idx), -1).all(axis=1)
+            free[idx[~good]] = False
     if not free.any():
         return None
     cands = cands[free]
@@ -161,8 +166,17 @@ def pick(
     why = "" if sweep_checked else extraction_problem(b_held, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return None, why
+
+    def approach_free(qs: np.ndarray) -> np.ndarray:
+        """The approach's checker (the target exempt for the cup zone only), then back to the strict one."""
+        ctx.checker.update(b, ignore_slot=i)
+        try:
+            return np.asarray(ctx.checker.check(qs).free)
+        finally:
+            ctx.checker.update(b)
+
     ctx.checker.update(b)
-    q_pre = family(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds)
+    q_pre = family(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free)
     if q_pre is None:
         return None, f"no free pre-grasp of object {i} from which the extraction is reachable"
     path, why = ctx.plan(q_pre, "to pre-grasp")

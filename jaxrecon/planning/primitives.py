@@ -265,7 +265,21 @@ def dilate_mask(mask: np.ndarray, r: int) -> np.ndarray:
 
 
 def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: float = 0.0) -> str:
-    """Why lifting ``slot`` by ``lift_m`` and pulling it straight out along -x would sweep unsafe space, or "".
+    """Why lifting ``slot`` by ``lift_m`` and pulling it straight out along -x would sweep unsafe space, or ""
+    (the message of :func:`extraction_hits`)."""
+    hit, hidden, why = extraction_hits(belief, slot, lift_m, floor_band_m)
+    if why:
+        return why
+    if hit:
+        return f"the extraction sweep of object {slot} meets objects {hit}"
+    if hidden:
+        return f"the extraction sweep of object {slot} meets never-observed-free space ({hidden} cubes)"
+    return ""
+
+
+def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: float = 0.0) -> tuple[list, int, str]:
+    """(objects met, never-observed-free cubes met, "" or why the sweep cannot be formed) by lifting ``slot``
+    by ``lift_m`` and pulling it straight out along -x.
 
     The object's plausible volume (:func:`volumes.plausible_volumes`; pass the belief with the grasp-time cuts of
     :func:`mark_outside_empty`) is lifted by ``lift_m`` (each point up its own column: objects do not stack)
@@ -273,8 +287,8 @@ def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: f
     the paper's extraction condition a point of the object and its row's observed front bound a segment of
     object, so a cube still wholly behind its row's front (:func:`volumes.observed_front_index`) is the lifted
     object's own space. Every other swept cube (in front of the lifted object) must not meet another object's
-    plausible volume (its grid voxels
-    grown by one, looked up at the cube's centre: every cube within one voxel) nor a never-observed-free
+    plausible volume (looked up at the cube's 8 corners, a hair inside: two axis-aligned cubes of one size
+    overlap iff a corner of one lies in the other; other grids are the same size) nor a never-observed-free
     workspace voxel outside the object's own rest volume (looked up at the cube's 8 corners; the floor band
     cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption). Along these two
     lines the held checker relies on this check for the held volume against belief obstacles (module docs).
@@ -284,7 +298,7 @@ def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: f
     vols = volumes.plausible_volumes(belief)
     pts = slot_points(belief, slot, vols[slot])
     if len(pts) == 0:
-        return f"object {slot} has no volume"
+        return [], 0, f"object {slot} has no volume"
     half = v / 2
     lifts = np.arange(0.0, lift_m + half, half)
     lifts[-1] = lift_m
@@ -309,15 +323,32 @@ def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: f
         3, 8
     ).T[None] * (1 - 1e-3)  # corners a hair inside (float32 poses)
     active = np.flatnonzero(np.asarray(m.label) >= 0)
-    hit = [int(j) for j in active if j != slot and _grid_lookup(belief, int(j), dilate_mask(vols[j], 1), swept).any()]
-    if hit:
-        return f"the extraction sweep of object {slot} meets objects {hit}"
+    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
     rest_ws = workspace_cons(belief)[slot]
     net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
     hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
-    if hidden.any():
-        return f"the extraction sweep of object {slot} meets never-observed-free space ({int(hidden.sum())} cubes)"
-    return ""
+    return hit, int(hidden.sum()), ""
+
+
+def with_grasp_cuts(belief: Belief, slot: int, max_depth_m: float) -> Belief:
+    """The belief as a pick of ``slot`` will carry it: :func:`mark_outside_empty` from its observed front face,
+    with the object-depth prior ``max_depth_m`` (unchanged when it has no observed surface)."""
+    face = grasp_point(belief, slot)
+    return belief if face is None else mark_outside_empty(belief, slot, face[0], max_depth_m)
+
+
+def _meets(belief: Belief, slot: int, mask: np.ndarray, corners: np.ndarray) -> bool:
+    """Whether any cube, given by its 8 corners (M, 8, 3) world metres, has a corner in a ``mask`` voxel of
+    ``slot``'s grid (cubes outside the grid's bounds are skipped first)."""
+    g = belief.models.grid
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    lo = np.asarray(g.origin_m)
+    hi = lo + np.asarray(g.shape) * g.voxel_m
+    local_c = (corners.mean(axis=1) - T[:3, 3]) @ T[:3, :3]
+    near = np.all((local_c > lo - g.voxel_m) & (local_c < hi + g.voxel_m), axis=1)
+    if not near.any():
+        return False
+    return bool(_grid_lookup(belief, slot, mask, corners[near].reshape(-1, 3)).any())
 
 
 def _grid_lookup(belief: Belief, slot: int, mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -339,8 +370,9 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     Objects do not stack (the paper's assumption), so the columns over the object's true footprint hold no other
     object and lifting it cannot meet one; the shelf is checked by the held check at the lifted pose. This is
     a check of that assumption where it can be seen: over every grid column of the observed (optimistic)
-    volume, the voxels from the column's top up by ``lift_m`` must lie at least one workspace voxel away from
-    never-observed-free space (other than this object's) and from every other object's volume.
+    volume, the voxels from the column's top up by ``lift_m``, as whole cubes (their 8 corners), must not overlap
+    any other object's plausible volume (looked up in its own grid, as :func:`extraction_problem` does) and
+    (their 8 corners), stay out of never-observed-free workspace voxels other than this object's own volume.
     (The grid is axis-aligned with world z.)
     """
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
@@ -356,9 +388,18 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     ext = np.concatenate([np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)])
     local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
     pts = local @ T[:3, :3].T + T[:3, 3]
-    bad = _near_others_or_hidden(belief, slot, pts, belief.net_occluded)
-    if bad:
-        return f"{bad} of {len(pts)} voxels swept by the lift meet hidden space or another object"
+    vols = volumes.plausible_volumes(belief)
+    active = np.flatnonzero(np.asarray(belief.models.label) >= 0)
+    half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
+    corners = pts[:, None, :] + half * signs[None]
+    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
+    if hit:
+        return f"the voxels swept by the lift of object {slot} meet objects {hit}"
+    net = np.asarray(belief.net_occluded) & ~workspace_cons(belief)[slot]
+    hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+    if hidden.any():
+        return f"{int(hidden.sum())} of {len(pts)} voxels swept by the lift meet never-observed-free space"
     return ""
 
 

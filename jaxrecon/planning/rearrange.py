@@ -36,9 +36,10 @@ from jaxrecon.planning.grasping import (
 from jaxrecon.planning.primitives import (
     Planner,
     PrimitiveResult,
-    extraction_problem,
+    extraction_hits,
     grasp_point,
     tcp_pose,
+    with_grasp_cuts,
     workspace_cons,
 )
 from jaxrecon.planning.sensing import _done, _reset, go_home, holding, settle
@@ -149,20 +150,26 @@ def _centre_sampled(belief: Belief) -> np.ndarray:
     return np.asarray(volumes.in_workspace(belief.models, volumes.plausible_volumes(belief), ws, cover=False))
 
 
-def blockers(belief: Belief, camera: CameraInfo, i: int) -> tuple[list[int], dict]:
+def blockers(
+    belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02, floor_band_m: float = 0.0, max_depth_m=None
+) -> tuple[list[int], dict]:
     """(slots to move for ``i``, details). Volumes: :func:`volumes.plausible_volumes` (revealed and reconstructed
     objects' conservative volumes cut to where the object can be), by voxel centres.
 
-    To move: every object whose volume meets ``i``'s sweep, and every reconstructed object whose volume meets its
-    vision cone. An unreconstructed object that meets only the cone is left where it is (``details["cone_left"]``):
-    ``i`` is fully revealed, so no object truly stands between it and the camera, and an unreconstructed
-    object's volume there is its unseen depth, which moving ``i`` out cannot hit.
+    To move: every object whose volume meets ``i``'s sweep or that its extraction check meets
+    (``primitives.extraction_hits`` on the belief as the pick will carry it, :func:`primitives.with_grasp_cuts`
+    with ``max_depth_m``; None: no cut), and every reconstructed object whose volume meets its vision cone.
+    An unreconstructed object that meets only the cone is left where it is (``details["cone_left"]``): ``i``
+    is fully revealed, so no object truly stands between it and the camera, and an unreconstructed object's
+    volume there is its unseen depth, which moving ``i`` out cannot hit.
     """
     sweep, cone = sweep_and_cone(belief, camera, i)
     cons_ws = _centre_sampled(belief)
     codes = np.asarray(order.status_codes(belief.status))
     active = [int(j) for j in np.flatnonzero(np.asarray(belief.models.label) >= 0) if j != i]
-    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep)]
+    b_cut = belief if max_depth_m is None else with_grasp_cuts(belief, i, max_depth_m)
+    met = set(extraction_hits(b_cut, i, lift_m, floor_band_m)[0])
+    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep) or j in met]
     in_cone = [j for j in active if j not in in_sweep and np.any(cons_ws[j] & cone)]
     hit = in_sweep + [j for j in in_cone if codes[j] == order.RECONSTRUCTED]
     hidden = np.asarray(belief.net_occluded) & sweep & ~cons_ws[i] & ~np.any(cons_ws, axis=0)
@@ -262,8 +269,12 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         return _done(ctx, "refused", holding(ctx), t0)
     if not 0 <= i < n or int(np.asarray(ctx.belief.models.label)[i]) < 0:
         return _done(ctx, "refused", f"object {i} is not a known object", t0)
+
+    def find() -> tuple[list[int], dict]:
+        return blockers(ctx.belief, ctx.env.camera, i, cfg.lift_m, ctx.floor_band_m, cfg.assumed_max_depth_m)
+
     with ctx.timed("pose_generation"):
-        hit, details = blockers(ctx.belief, ctx.env.camera, i)
+        hit, details = find()
     details["blockers"] = list(hit)
     codes = np.asarray(order.status_codes(ctx.belief.status))
     unrec = [j for j in hit if codes[j] != order.RECONSTRUCTED]
@@ -271,20 +282,20 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         return _done(ctx, "refused", f"blockers {unrec} of object {i} are not reconstructed", t0, **details)
     moved: dict = {}
     details["moved"] = moved
-    for _ in range(len(hit) + 1):  # each round moves one blocker; bounded by the blockers found at the start
+    bound = 2 * len(hit) + 1
+    for _ in range(bound):  # each round moves one object, never one twice: bounded by the objects in the shelf
         with ctx.timed("pose_generation"):
             sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera, i)
-            now, _ = blockers(ctx.belief, ctx.env.camera, i)
+            now, _ = find()
         if not now:
             return _done(ctx, "ok", "" if moved else f"object {i} has no blockers", t0, **details)
         if any(j in moved for j in now):
             return _done(ctx, "failed", f"moved blockers {sorted(moved)} still block object {i}", t0, **details)
         cons_ws = workspace_cons(ctx.belief)
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in now}
-        j = min(now, key=lambda s: front[s])  # front-most first: it may stand in front of another blocker
-        why = extraction_problem(ctx.belief, j, cfg.lift_m, ctx.floor_band_m)
+        j, why = _movable_first(ctx, min(now, key=lambda s: front[s]), i, moved, cfg)
         if why:
-            return _done(ctx, "failed", f"blocker {j} cannot be moved now: {why}", t0, **details)
+            return _done(ctx, "failed", why, t0, **details)
         goal, why = plan_placement(ctx, j, sweep | cone | cons_ws[i], cfg)
         if goal is None:
             return _done(ctx, "failed", why, t0, **details)
@@ -295,4 +306,26 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         x, y = goal.T_world_grid[:2, 3]
         yaw = math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0])
         moved[j] = (float(x), float(y), float(yaw))
-    return _done(ctx, "failed", f"blockers of object {i} remain after {len(hit)} moves", t0, **details)
+    return _done(ctx, "failed", f"blockers of object {i} remain after {bound} moves", t0, **details)
+
+
+def _movable_first(ctx: Planner, j: int, i: int, moved: dict, cfg: RearrangeConfig) -> tuple[int, str]:
+    """(the object to move first so that blocker ``j`` can be moved, ""), or (-1, why none can): ``j`` itself
+    when its extraction sweep is clear, else, following "the sweep of ``j`` meets ``k``", the first object of
+    the chain whose sweep is clear. Every object met must be reconstructed, not ``i``, not already moved."""
+    codes = np.asarray(order.status_codes(ctx.belief.status))
+    chain = [j]
+    for _ in range(ctx.belief.config.n_max):
+        k = chain[-1]
+        met, hidden, why = extraction_hits(
+            with_grasp_cuts(ctx.belief, k, cfg.assumed_max_depth_m), k, cfg.lift_m, ctx.floor_band_m
+        )
+        if why or hidden:
+            return -1, f"blocker {j} cannot be moved now: object {k}: {why or f'{hidden} never-observed-free cubes'}"
+        if not met:
+            return k, ""
+        bad = [m for m in met if m == i or m in chain or m in moved or codes[m] != order.RECONSTRUCTED]
+        if bad:
+            return -1, f"blocker {j} cannot be moved now: the extraction sweep of object {k} meets objects {met}"
+        chain.append(met[0])
+    return -1, f"blocker {j} cannot be moved now: a chain of {len(chain)} objects in each other's way"

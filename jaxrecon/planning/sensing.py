@@ -19,9 +19,9 @@ from jaxrecon.planning.primitives import (
     PrimitiveResult,
     extraction_problem,
     grasp_point,
-    mark_outside_empty,
     refusal,
     unseen_surface_count,
+    with_grasp_cuts,
 )
 
 SENSING_CENTRE = (-0.25, 0.0, 0.16)
@@ -124,11 +124,10 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
     i = int(i)
     why = holding(ctx) or refusal(ctx.belief, i)
     if not why:
-        face = grasp_point(ctx.belief, i)
-        if face is None:
+        if grasp_point(ctx.belief, i) is None:
             why = f"object {i} has no observed surface"
         else:  # the pull-out sweep of the volume it will carry (with the size prior)
-            b_cut = mark_outside_empty(ctx.belief, i, face[0], cfg.assumed_max_depth_m)
+            b_cut = with_grasp_cuts(ctx.belief, i, cfg.assumed_max_depth_m)
             why = extraction_problem(b_cut, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return _done(ctx, "refused", why, t0)
