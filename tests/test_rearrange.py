@@ -121,3 +121,34 @@ def test_rearrange_moves_the_reconstructed_blocker_safely(scene):
     assert not inside.any()
     assert blockers(b, ctx.env.camera, 1)[0] == []
     assert codes(ctx)[1] == order.REVEALED
+
+
+def test_the_vision_cone_is_the_space_on_lines_of_sight_to_seen_voxels():
+    """Against the definition on a hand-made camera: a voxel is in the cone iff it lies nearer than a seen voxel
+    on that voxel's line of sight (up to the splat of the seen voxel's projected half-diagonal)."""
+    from jaxrecon.env import CameraInfo, CameraIntrinsics
+    from jaxrecon.planning.rearrange import vision_cone
+
+    # Camera at the origin looking along world +x (OpenCV: z forward = world x, x right = world -y, y down = -z).
+    T_world_cam = np.eye(4)
+    T_world_cam[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    intr = CameraIntrinsics(width=64, height=64, fx=64.0, fy=64.0, cx=31.5, cy=31.5, near_m=0.01, far_m=5.0)
+    camera = CameraInfo(intrinsics=intr, T_world_cam=T_world_cam)
+    voxel = 0.01
+    axes = [np.arange(40) * voxel + 0.5 + voxel / 2, (np.arange(20) - 10) * voxel + voxel / 2]
+    centres = np.stack(np.meshgrid(axes[0], axes[1], axes[1], indexing="ij"), -1)  # x 0.5-0.9, y and z +-0.1
+    seen = np.zeros(centres.shape[:3], bool)
+    seen[30, 12, 12] = True  # one seen voxel at x = 0.805
+    cone = vision_cone(centres, voxel, seen, camera)
+    target = centres[30, 12, 12]
+    # The segment from the camera to the seen voxel: every voxel it passes through (sampled) is in the cone.
+    for t in np.linspace(0.7, 0.98, 15):
+        p = target * t
+        idx = tuple(np.floor((p - centres[0, 0, 0] + voxel / 2) / voxel).astype(int))
+        assert cone[idx], (t, idx)
+    assert not cone[30:].any()  # nothing at or behind the seen voxel's depth
+    # Far from the line of sight (more than the splat and a voxel away, in angle), nothing.
+    dirs = centres / np.linalg.norm(centres, axis=-1, keepdims=True)
+    off = np.degrees(np.arccos(np.clip(dirs @ (target / np.linalg.norm(target)), -1, 1)))
+    assert not cone[off > 3.0].any()
+    assert cone.sum() < 0.05 * cone.size

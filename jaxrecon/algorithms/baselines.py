@@ -393,7 +393,7 @@ def run_greedy(
     return finish(ctx, tally, reason or _stop_reason(ctx, None), t0, say, n_objects=n)
 
 
-def greedy_move(ctx: Planner, cfg: RearrangeConfig = BASELINE_PLACEMENT) -> PrimitiveResult:
+def greedy_move(ctx: Planner, cfg: RearrangeConfig = BASELINE_PLACEMENT, min_gain_m3: float = 0.0) -> PrimitiveResult:
     """One greedy move, as one primitive result: draw ``GREEDY_SAMPLES`` moves of the reconstructed objects whose
     extraction is safe (:func:`move_choices`), try the ``GREEDY_IK_TRIES`` with the largest estimated revealed
     volume, best first (ties: in the order drawn), for an IK-feasible goal (:func:`_goal_at`), and execute the
@@ -402,7 +402,8 @@ def greedy_move(ctx: Planner, cfg: RearrangeConfig = BASELINE_PLACEMENT) -> Prim
     "refused" (nothing moved) with ``details["stage"]`` "none" when no reconstructed object can be extracted
     safely or none has a free placement (a state only a motion changes), "placement" when no tried goal is
     IK-feasible (another draw may find one); else "ok" or "failed". ``details``: ``slot``, ``gain_m3``
-    (estimated) and ``placement`` (x, y, yaw) of the move tried.
+    (estimated) and ``placement`` (x, y, yaw) of the move tried. Moves estimated to reveal less than
+    ``min_gain_m3`` are not tried ("refused", stage "gain", when none is left).
     """
     t0 = time.perf_counter()
     _reset(ctx)
@@ -417,8 +418,11 @@ def greedy_move(ctx: Planner, cfg: RearrangeConfig = BASELINE_PLACEMENT) -> Prim
     choices, gains = move_choices(ctx, movable, GREEDY_SAMPLES, cfg)
     if not choices:
         return _done(ctx, "refused", f"no free placement for objects {movable}", t0, stage="none")
+    if not np.any(gains >= min_gain_m3):
+        return _done(ctx, "refused", f"no move reveals {min_gain_m3 * 1e6:.0f} cm^3", t0, stage="gain",
+                     gain_m3=float(gains.max()))  # fmt: skip
     ctx.checker.update(ctx.belief)
-    for k in np.argsort(-gains, kind="stable")[:GREEDY_IK_TRIES]:
+    for k in [k for k in np.argsort(-gains, kind="stable") if gains[k] >= min_gain_m3][:GREEDY_IK_TRIES]:
         j, p = choices[k]
         goal = _goal_at(ctx, j, p, cfg)
         if goal is not None:

@@ -4,11 +4,16 @@ blockers, until nothing is left hidden.
 The revealed queue holds the fully revealed, not yet reconstructed objects in the order they were revealed. The
 head ``i`` is tried: ``rearrange(i)`` (move reconstructed blockers of its sweep volume and vision cone), then
 ``reconstruct(i)``. On failure ``i`` goes to the back of the queue and the failure count N_F grows; on success
-N_F is reset. When N_F reaches the queue's length (every remaining candidate failed since the last success) the
-run fails. Perception runs after every action (inside the primitives). The algorithm does not know how many
-objects there are: it succeeds when no known object is unreconstructed and no occluded space that could hide
-an object is left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs
-an object or counts a failure, and a failure streak ends the run.
+N_F is reset. When N_F reaches :data:`ATTEMPTS` times the queue's length (every remaining candidate failed
+since the last success, each given :data:`ATTEMPTS` tries: the primitives sample IK seeds, placements and
+plans, so a second try can succeed where the first did not) the run fails. Perception runs after every action
+(inside the primitives). When the queue is empty but occluded space is left (objects put back hide their
+own former place from the views made while they were held), up to :data:`VIS_MOVES` moves of reconstructed
+objects reveal it (the paper's vis_rearrange; the move that reveals the most, by the greedy baseline's
+estimate), and the queue is refilled from what they reveal. The algorithm does not know how many objects there
+are: it succeeds when no known object is unreconstructed and no occluded space that could hide an object is
+left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs an object or
+counts a failure, and a failure streak ends the run.
 """
 
 from __future__ import annotations
@@ -26,6 +31,10 @@ from jaxrecon.planning.primitives import Planner, PrimitiveResult, rearrange, re
 #: Remaining occlusion (outside the wall shell, m^3) at or under which nothing can hide: less than the interior
 #: (2 x 2 x 7 voxels of 1 cm) of the smallest benchmark object, 4 x 4 x 9 cm.
 HIDDEN_TOL_M3 = 20e-6
+#: Tries each remaining candidate gets since the last success before the run fails.
+ATTEMPTS = 2
+#: At most this many moves to reveal occlusion that is left when the queue is empty (the paper's vis_rearrange).
+VIS_MOVES = 3
 
 
 class Tally:
@@ -93,6 +102,22 @@ def finish(
     return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason)
 
 
+def _nothing_hidden(ctx: Planner) -> bool:
+    """Whether no occluded space that could hide an object is left (:func:`volumes.hideable_occluded`)."""
+    return volumes.hideable_occluded_m3(ctx.belief, ctx.floor_band_m) <= HIDDEN_TOL_M3
+
+
+def _reveal(ctx: Planner, tally: Tally, say) -> bool:
+    """With the queue empty and occlusion left: one move of a reconstructed object that reveals the most of it
+    (the paper's vis_rearrange, by the greedy baseline's estimate, at least ``HIDDEN_TOL_M3``). Whether it moved."""
+    from jaxrecon.algorithms.baselines import greedy_move  # the baselines build on this module
+
+    r = greedy_move(ctx, min_gain_m3=HIDDEN_TOL_M3)
+    tally.add(r, rearrangement=True)
+    say(action_line("reveal", r))
+    return r.ok
+
+
 def run(
     env: Environment,
     *,
@@ -115,20 +140,29 @@ def run(
     t0 = time.perf_counter()
     ctx, tally = start(env, seed, ctx)
     queue: list[int] = []
-    failures = 0
+    failures = vis_moves = 0
     reason = ""
-    # Each pass reconstructs an object or counts a failure; a streak of len(queue) failures ends the run, and
-    # at most n_max objects are ever reconstructed: the loop is bounded by n_max * (n_max + 1) passes.
+    # Each pass reconstructs an object or counts a failure; a streak of ATTEMPTS * len(queue) failures ends the
+    # run, and at most n_max objects are ever reconstructed: the loop is bounded by n_max * (A * n_max + 1) passes.
     n_max = ctx.belief.config.n_max
-    for _ in range(n_max * (n_max + 1)):
+    for _ in range(n_max * (ATTEMPTS * n_max + 1) + VIS_MOVES):
         codes = np.asarray(order.status_codes(ctx.belief.status))
         queue = [j for j in queue if codes[j] == order.REVEALED]
         queue += [int(j) for j in np.flatnonzero(codes == order.REVEALED) if int(j) not in queue]
-        if not queue:
-            break
         if deadline_s is not None and time.perf_counter() >= deadline_s:
-            reason = "timeout"
+            reason = "timeout" if queue or not _nothing_hidden(ctx) else ""
             break
+        if not queue:
+            if _nothing_hidden(ctx) or vis_moves >= VIS_MOVES:
+                break
+            moved = _reveal(ctx, tally, say)
+            vis_moves += 1
+            if ctx.held_slot is not None:
+                reason = f"the robot still holds object {ctx.held_slot} after a failed recovery"
+                break
+            if not moved:
+                break
+            continue
         i = queue[0]
         r = rearrange(ctx, i)
         tally.add(r, rearrangement=True)
@@ -146,7 +180,7 @@ def run(
         else:
             failures += 1
             queue = queue[1:] + [i]
-            if failures >= len(queue):
+            if failures >= ATTEMPTS * len(queue):
                 reason = f"every remaining candidate failed since the last success: {queue}; last: {r.reason}"
                 break
     else:

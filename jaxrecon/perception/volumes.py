@@ -16,6 +16,7 @@ grid, dilated so that a workspace voxel is marked if its cube may meet a marked 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -92,7 +93,11 @@ def in_workspace(models: ObjectModels, masks: jax.Array, workspace: VoxelGrid, c
     Returns:
       (B, Xw, Yw, Zw) bool.
     """
-    grid = models.grid
+    return _in_workspace(models.grid, models.T_world_grid, jnp.asarray(masks, bool), workspace, bool(cover))
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "workspace", "cover"))
+def _in_workspace(grid: VoxelGrid, T_world_grid, masks, workspace: VoxelGrid, cover: bool) -> jax.Array:
     r = math.ceil((0.5 * math.sqrt(3) * (workspace.voxel_m + grid.voxel_m)) / grid.voxel_m - 0.5) if cover else 0
     # Dilate into a grid padded by r voxels: workspace voxels just outside the object grid may meet it too.
     padded_grid = VoxelGrid(
@@ -100,7 +105,7 @@ def in_workspace(models: ObjectModels, masks: jax.Array, workspace: VoxelGrid, c
     )
     padded = jnp.pad(masks, [(0, 0)] + [(r, r)] * 3)
     dilated = jax.vmap(lambda m: _dilate(m, r))(padded)
-    return jax.vmap(lambda m, T: _sample_one(m, T, padded_grid, workspace))(dilated, models.T_world_grid)
+    return jax.vmap(lambda m, T: _sample_one(m, T, padded_grid, workspace))(dilated, T_world_grid)
 
 
 @jax.jit

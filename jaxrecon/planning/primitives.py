@@ -232,8 +232,15 @@ def workspace_cons(belief: Belief, masks=None) -> np.ndarray:
     """(n_max, X, Y, Z) the objects' volumes on the workspace (covering): by default
     :func:`volumes.plausible_volumes` (conservative volumes, those of revealed and reconstructed objects cut to
     where the object can be under the paper's extraction condition), or the given (n_max, ...) grid ``masks``."""
-    cons = jnp.asarray(volumes.plausible_volumes(belief) if masks is None else masks)
-    return np.asarray(volumes.in_workspace(belief.models, cons, belief.config.workspace, cover=True))
+    cons = np.asarray(volumes.plausible_volumes(belief) if masks is None else masks)
+    ws = belief.config.workspace
+    out = np.zeros((len(cons),) + ws.shape, bool)
+    used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))  # only slots with a volume (a compile per count)
+    if len(used):
+        m = belief.models
+        sub = dataclasses.replace(m, T_world_grid=m.T_world_grid[used])
+        out[used] = np.asarray(volumes.in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True))
+    return out
 
 
 def _ws_lookup(belief: Belief, mask_ws: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -273,7 +280,7 @@ def extraction_problem(belief: Belief, slot: int, lift_m: float, floor_band_m: f
     if hit:
         return f"the extraction sweep of object {slot} meets objects {hit}"
     if hidden:
-        return f"the extraction sweep of object {slot} meets never-observed-free space ({hidden} cubes)"
+        return f"the extraction sweep of object {slot} meets never-observed-free space ({hidden} voxels)"
     return ""
 
 
@@ -293,39 +300,75 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption). Along these two
     lines the held checker relies on this check for the held volume against belief obstacles (module docs).
     """
-    m, ws = belief.models, belief.config.workspace
-    v = m.grid.voxel_m
     vols = volumes.plausible_volumes(belief)
-    pts = slot_points(belief, slot, vols[slot])
-    if len(pts) == 0:
+    if not vols[slot].any():
         return [], 0, f"object {slot} has no volume"
-    half = v / 2
-    lifts = np.arange(0.0, lift_m + half, half)
-    lifts[-1] = lift_m
-    travel = float(pts[:, 0].max() + half)
-    pulls = np.arange(half, travel + half, half)
-    # The lift: each cube moves up its own column (objects do not stack): nothing to check. The pull: a cube of
-    # the lifted volume is own space while it stays behind its row's observed front (convexity: between the
-    # front and a point of the object lies object); past it, it sweeps space in front of the lifted object.
+    rest_ws = workspace_cons(belief)[slot]
+    ws = belief.config.workspace
+    net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
     front = volumes.observed_front_index(belief, slot)
-    if front is None:
-        front_x = np.full(len(pts), np.inf)  # no exemption
-    else:
-        g = m.grid
-        T = np.asarray(m.T_world_grid[slot], np.float64)
-        ids = np.argwhere(np.asarray(vols[slot]))  # the same order as slot_points
-        front_x = T[0, 3] + g.origin_m[0] + front[ids[:, 1], ids[:, 2]] * v  # the low face of the front voxel
+    if front is None:  # a turned grid: its rows are not along the pull; sweep cube by cube
+        return _extraction_hits_cubes(belief, slot, lift_m, vols, net)
+    return _extraction_hits_rows(belief, slot, lift_m, vols, net, front)
+
+
+def _extraction_hits_rows(belief: Belief, slot: int, lift_m: float, vols, net, front) -> tuple[list, int, str]:
+    """:func:`extraction_hits` for a grid aligned with the world, by rows: the pulled cubes of a grid row (y, z)
+    of the lifted volume that leave the row's own space form one box, x below ``U = max_k min(front_x + v,
+    x_k)`` (``x_k`` the row's voxel centres, ``front_x`` the low face of its front voxel; the pull starts half a
+    voxel out and continues past the opening), as wide and high as the row's voxels. An obstacle cube (another
+    object's plausible voxel, or a never-observed-free workspace voxel ``net``) is met when it overlaps a box."""
+    m, ws = belief.models, belief.config.workspace
+    g = m.grid
+    v, h = g.voxel_m, g.voxel_m / 2
+    T = np.asarray(m.T_world_grid[slot], np.float64)
+    o = np.asarray(g.origin_m) + T[:3, 3]  # the grid's low corner in the world
+    ids = np.argwhere(vols[slot])
+    x_k = o[0] + (ids[:, 0] + 0.5) * v
+    fx = np.where(front[ids[:, 1], ids[:, 2]] < g.shape[0], o[0] + front[ids[:, 1], ids[:, 2]] * v, np.inf)
+    upper = np.full(g.shape[1:], -np.inf)
+    np.maximum.at(upper, (ids[:, 1], ids[:, 2]), np.minimum(fx + v, x_k))
+    y0, z0 = o[1], o[2] + lift_m  # row (iy, iz) spans y0 + [iy, iy + 1] v, z0 + [iz, iz + 1] v
+
+    def meets(centres: np.ndarray, half_c: float) -> np.ndarray:
+        """(N,) bool: the cubes (centres (N, 3), half side ``half_c``) that overlap some row's box."""
+        reach = h + half_c - 1e-3 * h  # a hair inside, as the cube corners of the other path
+        out = np.zeros(len(centres), bool)
+        span = int(math.ceil(reach / v)) + 1
+        cy = np.floor((centres[:, 1] - y0) / v).astype(int)
+        cz = np.floor((centres[:, 2] - z0) / v).astype(int)
+        for dy in range(-span, span + 1):
+            for dz in range(-span, span + 1):
+                iy, iz = cy + dy, cz + dz
+                ok = (iy >= 0) & (iy < g.shape[1]) & (iz >= 0) & (iz < g.shape[2])
+                ok &= np.abs(centres[:, 1] - (y0 + (iy + 0.5) * v)) < reach
+                ok &= np.abs(centres[:, 2] - (z0 + (iz + 0.5) * v)) < reach
+                u = np.where(ok, upper[np.clip(iy, 0, g.shape[1] - 1), np.clip(iz, 0, g.shape[2] - 1)], -np.inf)
+                out |= centres[:, 0] - half_c + 1e-3 * h < u
+        return out
+
+    active = np.flatnonzero(np.asarray(m.label) >= 0)
+    hit = [int(j) for j in active if j != slot and meets(slot_points(belief, int(j), vols[j]), h).any()]
+    hidden = int(meets(ws.centres_np()[net], ws.voxel_m / 2).sum())
+    return hit, hidden, ""
+
+
+def _extraction_hits_cubes(belief: Belief, slot: int, lift_m: float, vols, net) -> tuple[list, int, str]:
+    """:func:`extraction_hits` cube by cube (any grid pose): the lifted volume's voxels swept as cubes in steps of
+    half a voxel along -x until out of the shelf, each looked up at its 8 corners (no own-space exemption)."""
+    m = belief.models
+    v = m.grid.voxel_m
+    half = v / 2
+    pts = slot_points(belief, slot, vols[slot])
+    pulls = np.arange(half, float(pts[:, 0].max() + half) + half, half)
+    if len(pulls) == 0:  # already out of the shelf
+        return [], 0, ""
     lifted = pts + [0.0, 0.0, lift_m]
     swept = np.concatenate([lifted - [dx, 0.0, 0.0] for dx in pulls])  # (M, 3) centres of the pulled cubes
-    behind = np.concatenate([lifted[:, 0] - dx - half >= front_x for dx in pulls])
-    swept = swept[~behind]
-    corners = swept[:, None, :] + half * np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(
-        3, 8
-    ).T[None] * (1 - 1e-3)  # corners a hair inside (float32 poses)
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
+    corners = swept[:, None, :] + half * signs[None] * (1 - 1e-3)  # corners a hair inside (float32 poses)
     active = np.flatnonzero(np.asarray(m.label) >= 0)
     hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
-    rest_ws = workspace_cons(belief)[slot]
-    net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
     hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
     return hit, int(hidden.sum()), ""
 
