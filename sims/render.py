@@ -123,6 +123,15 @@ class CameraRenderer:
                 table[g.segid + 1] = self._labels[g.objid]
         return table
 
+    def _update_scene(self, data: mujoco.MjData) -> mujoco.MjvScene:
+        """The scene of the current state, the GL context made current (raises after :meth:`close`)."""
+        if self._context is None:
+            raise RuntimeError("render called after close")
+        self._gl.make_current()
+        scene = self._scene
+        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
+        return scene
+
     def render(self, data: mujoco.MjData, rgb: bool = False):
         """Render the current state (kinematics must be up to date).
 
@@ -131,11 +140,7 @@ class CameraRenderer:
           seg: (H, W) int32 labels.
           rgb: (H, W, 3) uint8 or None.
         """
-        if self._context is None:
-            raise RuntimeError("render called after close")
-        self._gl.make_current()
-        scene = self._scene
-        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
+        scene = self._update_scene(data)
         flags = scene.flags.copy()
         scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
@@ -168,11 +173,7 @@ class CameraRenderer:
     def render_rgb(self, data: mujoco.MjData, shadows: bool = False) -> np.ndarray:
         """(H, W, 3) uint8 lit colour image of the current state only (no depth or segmentation pass), for
         videos; ``shadows`` off by default (cheaper)."""
-        if self._context is None:
-            raise RuntimeError("render called after close")
-        self._gl.make_current()
-        scene = self._scene
-        mujoco.mjv_updateScene(self.model, data, self._option, None, self._camera, mujoco.mjtCatBit.mjCAT_ALL, scene)
+        scene = self._update_scene(data)
         flags = scene.flags.copy()
         scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
         try:
