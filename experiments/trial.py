@@ -193,11 +193,6 @@ def _describe(exc: BaseException) -> str:
 _RECONSTRUCTED_LINE = re.compile(rb"^" + re.escape(ACTION_PREFIX.encode()) + rb"reconstruct\(\d+\): ok\b")
 
 
-def _count_lines(path: str | None) -> int:
-    """Action lines in a log file; 0 when it does not exist."""
-    return _log_counts(path)[0]
-
-
 def _log_counts(path: str | None) -> tuple[int, int]:
     """(action lines, successful ``reconstruct(i)`` lines) in a log file; (0, 0) when it does not exist. What a
     killed trial's record keeps of its progress."""

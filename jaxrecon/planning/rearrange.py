@@ -72,16 +72,23 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
     """
     ws = belief.config.workspace
     vol = _centre_sampled(belief)[i]
-    seen = np.asarray(volumes.in_workspace(belief.models, volumes.optimistic(belief.models), ws, cover=True))[i]
+    seen = _slot_in_workspace(belief, volumes.optimistic(belief.models), i)
     k = math.ceil(lift_m / ws.voxel_m - 1e-9)
-    near = np.asarray(volumes.in_workspace(belief.models, volumes.surface_evidence(belief.models), ws, cover=True))
-    front = _row_fronts(vol, near[i])
+    front = _row_fronts(vol, _slot_in_workspace(belief, volumes.surface_evidence(belief.models), i))
     lifted = np.full_like(front, -1)
     lifted[:, k:] = front[:, :-k]
     x = np.arange(vol.shape[0])[:, None, None]
     sweep = (x <= front[None]) | (x <= lifted[None])
     cone = vision_cone(ws.centres_np(), ws.voxel_m, seen, camera) & ~vol & ~seen
     return sweep, cone
+
+
+def _slot_in_workspace(belief: Belief, masks, i: int) -> np.ndarray:
+    """(X, Y, Z) slot ``i``'s grid mask (of ``masks`` (n_max, ...)) on the workspace, covering; only that slot
+    is resampled (:func:`primitives.workspace_cons`)."""
+    only = np.zeros(np.shape(masks), bool)
+    only[i] = np.asarray(masks)[i]
+    return workspace_cons(belief, only)[i]
 
 
 def _row_fronts(vol: np.ndarray, seen: np.ndarray) -> np.ndarray:
