@@ -276,3 +276,35 @@ def test_held_exemptions_remove_only_what_they_name(boxes):
         checker.update(belief, held_slot=0, T_tcp_grid=T_tcp_grid, held_ignore_boxes=(7,))
     with pytest.raises(ShapeError, match="held_exempt"):
         checker.update(belief, held_exempt=everything)
+
+
+def test_the_cup_zone_ignores_a_neighbours_unseen_voxels_near_the_target_only(paper):
+    """With a target, the cup zone's obstacles leave out an unreconstructed neighbour's unseen voxels within
+    touch_m of the target (unobserved space, as the never-observed-free voxels there), and keep the neighbour's
+    observed surface, its voxels farther away, and everything for the rest of the robot."""
+    from jaxrecon.perception import volumes
+
+    narrow = ObjectSpec("box", (0.14, 0.0, 0.046), 0.0, size=(0.03, 0.03, 0.09))
+    beside = ObjectSpec("box", (0.165, 0.05, 0.061), 0.0, size=(0.06, 0.06, 0.12))
+    instance = Instance(name="narrow", n_objects=2, level=1, objects=(narrow, beside))
+    with World(instance, paper.shelf, paper.camera) as world:
+        belief = first_belief(world)
+    ws = belief.config.workspace
+    labels = np.asarray(belief.models.label)
+    assert (labels >= 0).sum() == 2
+    cons = np.asarray(volumes.in_workspace(belief.models, jax.numpy.asarray(volumes.plausible_volumes(belief)), ws))
+    ys = [ws.centres_np()[..., 1][c].mean() for c in cons[:2]]
+    t, o = (0, 1) if abs(ys[0]) < abs(ys[1]) else (1, 0)
+    checker = BeliefCollisionChecker(world.robot, world.shelf)
+    checker.update(belief, ignore_slot=t)
+    pad = (checker._zone_field.dist_m.shape[0] - ws.shape[0]) // 2
+    inner = (slice(pad, -pad),) * 3
+    zone = np.asarray(checker._zone_field.dist_m)[inner] == 0
+    full = np.asarray(checker._full.dist_m)[inner] == 0
+    near = np.asarray(distance.build(cons[t], ws, 0, 0.03).dist_m) <= checker.touch_m
+    seen = np.asarray(volumes.in_workspace(belief.models, volumes.surface_evidence(belief.models), ws))[o]
+    exempt = cons[o] & near & ~seen
+    assert exempt.sum() > 0 and not (zone & exempt).any()
+    assert (cons[o] & seen).sum() > 0 and np.all(zone[cons[o] & seen])
+    assert np.all(zone[cons[o] & ~near])
+    assert np.all(full[cons[o]]) and np.all(full[cons[t]])  # the rest of the robot: everything

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jaxrecon.perception import order
+from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning.primitives import Planner, rearrange, reconstruct
 from jaxrecon.planning.rearrange import RearrangeConfig, blockers, reachable_placements, sweep_and_cone
 from sims.geometry import points_inside
@@ -152,3 +153,21 @@ def test_the_vision_cone_is_the_space_on_lines_of_sight_to_seen_voxels():
     off = np.degrees(np.arccos(np.clip(dirs @ (target / np.linalg.norm(target)), -1, 1)))
     assert not cone[off > 3.0].any()
     assert cone.sum() < 0.05 * cone.size
+
+
+def test_the_tool_corridor_is_the_voxels_near_the_tools_lines():
+    """Against brute force: a voxel cube is in the corridor iff it comes within the radius of the tcp's lines
+    (along x from in front of the shelf to the face point, at heights from the face's up to the lift's)."""
+    from jaxrecon.planning.rearrange import tool_corridor
+
+    grid = VoxelGrid((0.0, -0.1, 0.0), 0.01, (20, 20, 15))
+    face, lift, radius = np.array([0.123, 0.004, 0.061]), 0.02, 0.025
+    got = tool_corridor(grid.centres_np(), grid.voxel_m, face, lift, radius)
+    xs, zs = np.arange(-0.05, face[0] + 1e-9, 5e-4), np.arange(face[2], face[2] + lift + 1e-9, 5e-4)
+    pts = np.stack(np.meshgrid(xs, [face[1]], zs, indexing="ij"), -1).reshape(-1, 3)
+    c = grid.centres_np().reshape(-1, 3)
+    gap = np.maximum(np.abs(c[:, None] - pts[None]) - grid.voxel_m / 2, 0)
+    true = np.sqrt((gap**2).sum(-1)).min(1).reshape(grid.shape)
+    sure = np.abs(true - radius) > 1e-3  # away from the boundary (the brute force samples the lines)
+    assert got[sure].sum() > 50 and np.array_equal(got[sure], true[sure] < radius)
+    assert not got[face[0] + radius + 0.005 <= grid.centres_np()[..., 0]].any()  # nothing a radius behind the face

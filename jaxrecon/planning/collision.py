@@ -29,7 +29,11 @@ Exemptions (all that is exempted, nothing else):
   4 cm) of the tcp. With ``ignore_slot`` set (the target of an approach), the cup zone is checked
   against the other objects' conservative volumes and against never-observed-free voxels farther than
   ``touch_m`` (default 2 cm) from the target's conservative volume, but not against the target itself
-  nor the unobserved voxels within ``touch_m`` of it (its surface voxels, which the cup must touch).
+  nor the unobserved voxels within ``touch_m`` of it (its surface voxels, which the cup must touch),
+  whether or not they lie in an unreconstructed object's conservative volume (the unseen part of a partly
+  seen object beside or behind the target is unobserved space like any other; the voxels near an
+  observed surface of another object (``volumes.surface_evidence``) and reconstructed objects' volumes stay
+  obstacles).
   The rest of the robot (every other sample) is checked against everything, the target included.
   With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check. Without
   either slot nothing is exempt.
@@ -50,7 +54,7 @@ import mujoco
 import numpy as np
 
 from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
-from jaxrecon.perception import volumes
+from jaxrecon.perception import order, volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning import collision_np, distance
@@ -325,7 +329,8 @@ class BeliefCollisionChecker:
         self._zone_field = self._full
         if ignore_slot is not None:
             near = np.asarray(distance.build(target, ws, 0, self.touch_m + ws.voxel_m).dist_m) <= self.touch_m
-            self._zone_field = distance.build((net & ~near) | others, ws, pad, cap)
+            unseen_others = others & ~_observed_others(belief, cons, keep, ws) if near.any() else others
+            self._zone_field = distance.build((net & ~near) | (others & ~(near & unseen_others)), ws, pad, cap)
         self._held = None
         self._fast = None
         if held_slot is not None:
@@ -467,6 +472,18 @@ class BeliefCollisionChecker:
                 self._cap_m,
             )
         return samples, held
+
+
+def _observed_others(belief: Belief, cons: np.ndarray, keep: np.ndarray, ws: VoxelGrid) -> np.ndarray:
+    """(X, Y, Z) bool: the workspace voxels (covering) of the kept slots' observed surfaces
+    (``volumes.surface_evidence``), and the whole volume (``cons``, (n_max, ...) grid masks) of the kept slots
+    that are reconstructed."""
+    codes = np.asarray(order.status_codes(belief.status))
+    rec = codes == order.RECONSTRUCTED
+    seen = np.array(volumes.surface_evidence(belief.models))
+    seen[rec] = np.asarray(cons)[rec]
+    seen[~keep] = False
+    return np.any(np.asarray(volumes.in_workspace(belief.models, jnp.asarray(seen), ws, cover=True)), axis=0)
 
 
 def _quat_axis(quat: np.ndarray) -> np.ndarray:

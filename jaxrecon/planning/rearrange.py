@@ -22,7 +22,7 @@ import numpy as np
 from jaxrecon.env import CameraInfo
 from jaxrecon.perception import order, volumes
 from jaxrecon.perception.belief import Belief
-from jaxrecon.planning import placement
+from jaxrecon.planning import distance, placement
 from jaxrecon.planning.grasping import (
     GraspConfig,
     PlaceGoal,
@@ -58,7 +58,13 @@ class RearrangeConfig(GraspConfig):
     goal_seeds: int = 48  # random IK seeds of a placement's family
 
 
-def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02):
+#: Radius (metres) of the tool's corridor kept clear for a pick: the suction cup's radius (12.5 mm) plus the
+#: checker's margin (5 mm), half its sample spacing (2.5 mm) and 5 mm of the distance bound's slack.
+TOOL_CORRIDOR_M = 0.025
+
+
+def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02,
+                   corridor_m: float = TOOL_CORRIDOR_M):  # fmt: skip
     """(sweep, cone) (X, Y, Z) bool workspace masks of object ``i`` (which objects to move, not a safety check:
     the extraction is checked by ``primitives.extraction_problem`` and the held-object checker).
 
@@ -66,7 +72,9 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
       of ``i``'s plausible volume (:func:`volumes.plausible_volumes`, resampled to workspace voxels by their
       centres), the voxels in front of the row's observed front (:func:`_row_fronts`, from
       :func:`volumes.surface_evidence`). Behind it, the row is
-      the object's own space when it is pulled out, as in ``primitives.extraction_problem``.
+      the object's own space when it is pulled out, as in ``primitives.extraction_problem``. With it, the
+      tool's corridor (:func:`tool_corridor`): the tool enters along -x to the grasp point and leaves lifted,
+      and the cup is wider than the narrowest objects' faces.
     cone: the vision cone, the workspace voxels that some line of sight from the camera to an observed
       (optimistic) voxel of ``i`` passes through in front of it (:func:`vision_cone`).
     """
@@ -79,8 +87,25 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
     lifted[:, k:] = front[:, :-k]
     x = np.arange(vol.shape[0])[:, None, None]
     sweep = (x <= front[None]) | (x <= lifted[None])
+    face = grasp_point(belief, i)
+    if face is not None and corridor_m > 0:
+        sweep |= tool_corridor(ws.centres_np(), ws.voxel_m, face, lift_m, corridor_m)
     cone = vision_cone(ws.centres_np(), ws.voxel_m, seen, camera) & ~vol & ~seen
     return sweep, cone
+
+
+def tool_corridor(centres_m: np.ndarray, voxel_m: float, face_m, lift_m: float, radius_m: float) -> np.ndarray:
+    """(X, Y, Z) bool: the voxels (centres ``centres_m`` (X, Y, Z, 3), world metres, cubes of side ``voxel_m``)
+    whose cube comes within ``radius_m`` of the tool's axis on a pick of the face point ``face_m`` (3,): the
+    tcp's straight lines along x from the opening side (any x in front of the face) to the face, at the face's
+    height up to ``lift_m`` above it (the approach, the lift and the extraction)."""
+    c = np.asarray(centres_m, np.float64)
+    h = voxel_m / 2
+    x0, y0, z0 = (float(v) for v in face_m)
+    gx = np.maximum(c[..., 0] - h - x0, 0.0)  # in front of the face: no gap along x
+    gy = np.maximum(np.abs(c[..., 1] - y0) - h, 0.0)
+    gz = np.maximum(np.maximum(z0 - (c[..., 2] + h), (c[..., 2] - h) - (z0 + lift_m)), 0.0)
+    return gx**2 + gy**2 + gz**2 < radius_m**2
 
 
 def _slot_in_workspace(belief: Belief, masks, i: int) -> np.ndarray:
@@ -158,25 +183,31 @@ def _centre_sampled(belief: Belief) -> np.ndarray:
 
 
 def blockers(
-    belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02, floor_band_m: float = 0.0, max_depth_m=None
-) -> tuple[list[int], dict]:
+    belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02, floor_band_m: float = 0.0, max_depth_m=None,
+    corridor_m: float = TOOL_CORRIDOR_M, touch_m: float = 0.02,
+) -> tuple[list[int], dict]:  # fmt: skip
     """(slots to move for ``i``, details). Volumes: :func:`volumes.plausible_volumes` (revealed and reconstructed
     objects' conservative volumes cut to where the object can be), by voxel centres.
 
-    To move: every object whose volume meets ``i``'s sweep or that its extraction check meets
-    (``primitives.extraction_hits`` on the belief as the pick will carry it, :func:`primitives.with_grasp_cuts`
-    with ``max_depth_m``; None: no cut), and every reconstructed object whose volume meets its vision cone.
+    To move: every object whose volume meets ``i``'s sweep or its tool corridor (:func:`tool_corridor`, radius
+    ``corridor_m``; an unreconstructed object's unseen voxels within ``touch_m`` of ``i``'s volume do not count,
+    as the checker's cup zone does not count them: ``collision.BeliefCollisionChecker``), or that its extraction
+    check meets (``primitives.extraction_hits`` on the belief as the pick will carry it,
+    :func:`primitives.with_grasp_cuts` with ``max_depth_m``; None: no cut), and every reconstructed object whose
+    volume meets its vision cone.
     An unreconstructed object that meets only the cone is left where it is (``details["cone_left"]``): ``i``
     is fully revealed, so no object truly stands between it and the camera, and an unreconstructed object's
     volume there is its unseen depth, which moving ``i`` out cannot hit.
     """
-    sweep, cone = sweep_and_cone(belief, camera, i)
+    sweep, cone = sweep_and_cone(belief, camera, i, lift_m, corridor_m=0.0)
     cons_ws = _centre_sampled(belief)
     codes = np.asarray(order.status_codes(belief.status))
     active = [int(j) for j in np.flatnonzero(np.asarray(belief.models.label) >= 0) if j != i]
     b_cut = belief if max_depth_m is None else with_grasp_cuts(belief, i, max_depth_m)
     met = set(extraction_hits(b_cut, i, lift_m, floor_band_m)[0])
-    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep) or j in met]
+    corridor = _corridor_obstacles(belief, i, cons_ws, codes, lift_m, corridor_m, touch_m)
+    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep) or j in met or np.any(corridor[j])]
+    sweep = sweep | np.any(corridor, axis=0)
     in_cone = [j for j in active if j not in in_sweep and np.any(cons_ws[j] & cone)]
     hit = in_sweep + [j for j in in_cone if codes[j] == order.RECONSTRUCTED]
     hidden = np.asarray(belief.net_occluded) & sweep & ~cons_ws[i] & ~np.any(cons_ws, axis=0)
@@ -186,6 +217,28 @@ def blockers(
         "hidden_in_sweep": int(hidden.sum()),
         "cone_left": [j for j in in_cone if j not in hit],
     }
+
+
+def _corridor_obstacles(belief: Belief, i: int, cons_ws, codes, lift_m: float, corridor_m: float, touch_m: float):
+    """(n_max, X, Y, Z) bool: each object's volume voxels (``cons_ws``, by centres) in ``i``'s tool corridor and
+    outside ``i``'s own volume (where the tool does not go); for unreconstructed objects only those that were
+    observed (surface evidence) or lie farther than ``touch_m`` from ``i``'s volume."""
+    out = np.zeros_like(cons_ws)
+    face = grasp_point(belief, i)
+    if face is None or corridor_m <= 0:
+        return out
+    ws = belief.config.workspace
+    corridor = tool_corridor(ws.centres_np(), ws.voxel_m, face, lift_m, corridor_m)
+    own = cons_ws[i]
+    out[:] = cons_ws & (corridor & ~own)[None]
+    out[i] = False
+    unrec = [j for j in np.flatnonzero(out.any(axis=(1, 2, 3))) if codes[j] != order.RECONSTRUCTED]
+    if unrec:
+        near = np.asarray(distance.build(own, ws, 0, touch_m + ws.voxel_m).dist_m) <= touch_m
+        seen = workspace_cons(belief, np.asarray(volumes.surface_evidence(belief.models)))
+        for j in unrec:
+            out[j] &= ~near | seen[j]
+    return out
 
 
 def reachable_placements(

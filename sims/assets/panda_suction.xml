@@ -51,7 +51,7 @@
                     <body name="tool" pos="0 0 0.107">
                       <geom name="tool_adapter" type="cylinder" fromto="0 0 -0.02 0 0 0.03" size="0.03"/>
                       <geom name="tool_shaft" fromto="0 0 0.03 0 0 0.285" size="0.012" rgba="0.3 0.3 0.35 1"/>
-                      <geom name="tool_cup" type="cylinder" fromto="0 0 0.286 0 0 0.30" size="0.018" rgba="0.1 0.1 0.1 1"/>
+                      <geom name="tool_cup" type="cylinder" fromto="0 0 0.286 0 0 0.30" size="0.0125" rgba="0.1 0.1 0.1 1"/>
                       <site name="tcp" pos="0 0 0.30" size="0.004" rgba="1 0 0 1"/>
                     </body>
                   </body>
