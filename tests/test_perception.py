@@ -321,6 +321,28 @@ def test_a_new_slot_starts_from_the_space_earlier_frames_saw_empty(paper):
     assert workspace_lookup(b1, free1, pts).all()
 
 
+def test_a_mask_without_sampled_points_waits_for_its_slot(paper):
+    """An object whose mask has no pixel among the ones sampled for the grid's place (a sliver seen past a
+    neighbour: here one odd pixel) gets no slot yet, instead of a grid at an infinite or NaN pose that no later
+    frame could fill; it gets one when it shows properly."""
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        obs = world.observe()
+    config = PerceptionConfig.for_shelf(world.shelf)
+    seg = np.array(obs.seg)
+    free = int(np.max(seg)) + 1  # a label no object has
+    v, u = np.argwhere((seg >= 0) & (np.asarray(obs.depth_m) > 0))[0]
+    v, u = v | 1, u | 1  # an odd row and column: never sampled (visible_bounds' stride 2)
+    assert np.asarray(obs.depth_m)[v, u] > 0
+    seg[v, u] = free
+    b = perceive(init_belief(config), dataclasses.replace(obs, seg=seg))
+    assert int(np.asarray(b.models.label)[free]) < 0
+    assert np.all(np.isfinite(np.asarray(b.models.T_world_grid)))
+    seg[v - 1 : v + 2, u - 1 : u + 2] = free  # now it shows at sampled pixels too
+    b = perceive(b, dataclasses.replace(obs, seg=seg))
+    assert int(np.asarray(b.models.label)[free]) == free
+    assert np.all(np.isfinite(np.asarray(b.models.T_world_grid)))
+
+
 @pytest.mark.parametrize("name", ["5-2-2", "5-3-4", "8-2-5", "8-3-1", "11-2-3", "11-3-7"])
 def test_every_object_lies_in_its_plausible_volume_after_the_first_view(paper, name):
     """The planner's volumes (``volumes.plausible_volumes``: revealed objects cut behind their observed fronts,
@@ -339,3 +361,56 @@ def test_every_object_lies_in_its_plausible_volume_after_the_first_view(paper, n
                 assert model_lookup(belief, vols[slots[0]], int(slots[0]), pts).all(), (name, oid)
             else:
                 assert workspace_lookup(belief, np.asarray(belief.net_occluded), pts).all(), (name, oid)
+
+
+def test_plausible_volumes_are_cached_per_belief_object(paper, monkeypatch):
+    """``plausible_volumes`` answers a repeated call with the very same belief from its cache: equal to a fresh
+    computation, a fresh writable array each time (changing it leaves the cache alone); another belief object
+    (another scene, or an equal copy, or a new one after the old is gone) gets its own result; beliefs with a numpy
+    leaf are not cached."""
+    import gc
+
+    config = None
+    beliefs = []
+    for name in ("5-1-1", "5-2-2"):
+        with World(paper.get(name), paper.shelf, paper.camera) as world:
+            config = config or PerceptionConfig.for_shelf(world.shelf)
+            beliefs.append(perceive(init_belief(config), world.observe()))
+    b1, b2 = beliefs
+    fresh1, fresh2 = volumes._plausible_volumes(b1), volumes._plausible_volumes(b2)
+    assert not np.array_equal(fresh1, fresh2)
+    computed = []
+    compute = volumes._plausible_volumes
+    monkeypatch.setattr(volumes, "_plausible_volumes", lambda b: computed.append(b) or compute(b))
+
+    first = volumes.plausible_volumes(b1)
+    again = volumes.plausible_volumes(b1)
+    assert len(computed) == 1  # the second call is a cache hit
+    np.testing.assert_array_equal(first, fresh1)
+    np.testing.assert_array_equal(again, fresh1)
+    assert again is not first and again.flags.writeable
+    again[:] = ~again  # the caller's own copy
+    first[:] = False
+    np.testing.assert_array_equal(volumes.plausible_volumes(b1), fresh1)
+    assert len(computed) == 1
+
+    np.testing.assert_array_equal(volumes.plausible_volumes(b2), fresh2)  # another belief: its own volumes
+    np.testing.assert_array_equal(volumes.plausible_volumes(b1), fresh1)  # both kept (2 entries)
+    assert len(computed) == 2
+
+    copy = dataclasses.replace(b1)  # equal leaves, another object: computed, not matched by content
+    np.testing.assert_array_equal(volumes.plausible_volumes(copy), fresh1)
+    assert len(computed) == 3 and computed[-1] is copy
+
+    with_numpy = dataclasses.replace(b1, moved=np.asarray(b1.moved))  # a mutable leaf: never cached
+    for _ in range(2):
+        np.testing.assert_array_equal(volumes.plausible_volumes(with_numpy), fresh1)
+    assert len(computed) == 5
+
+    for _ in range(3):  # a gone belief's entry never answers for a new object (ids are often recycled)
+        gone = dataclasses.replace(b2)
+        np.testing.assert_array_equal(volumes.plausible_volumes(gone), fresh2)
+        del gone
+        gc.collect()
+        np.testing.assert_array_equal(volumes.plausible_volumes(dataclasses.replace(b1)), fresh1)
+    assert len(volumes._plausible_cache) <= volumes.PLAUSIBLE_CACHE_SIZE

@@ -110,6 +110,51 @@ def test_refuses_a_target_whose_extraction_sweep_meets_unrevealed_space(scene):
     assert world.audit.motions == n
 
 
+def test_the_lift_check_sees_an_object_observed_above_the_top(scene):
+    """Object 0's first-view belief lifts cleanly. Another slot given object 0's grid and an observed surface two
+    voxels over each of its observed columns' tops: the lift meets it."""
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning.primitives import lift_sweep_problem
+
+    _, ctx = scene
+    b = ctx.belief
+    assert lift_sweep_problem(b, 0, 0.02) == ""
+    opt = np.asarray(volumes.optimistic(b.models))[0]
+    top = np.zeros_like(opt)
+    top[:, :, :-1] = opt[:, :, :-1] & ~opt[:, :, 1:]  # each observed column's top voxel
+    above = np.zeros_like(opt)
+    above[:, :, 2:] = top[:, :, :-2]  # two voxels over it (within the 2 cm lift of 6 mm voxels)
+    assert above.sum() > 0
+    k = int(np.flatnonzero(np.asarray(b.models.label) < 0)[0])  # a free slot
+    m = b.models
+    tsdf, weight = np.array(m.tsdf), np.array(m.weight)
+    tsdf[k], weight[k] = 1.0, 1.0  # observed empty ...
+    tsdf[k][above] = -0.5  # ... but for a surface over object 0
+    models = dataclasses.replace(
+        m,
+        tsdf=jnp.asarray(tsdf),
+        weight=jnp.asarray(weight),
+        label=m.label.at[k].set(k),
+        T_world_grid=m.T_world_grid.at[k].set(m.T_world_grid[0]),
+    )
+    assert f"meet objects [{k}]" in lift_sweep_problem(dataclasses.replace(b, models=models), 0, 0.02)
+
+
+def test_the_lift_check_ignores_unseen_space_a_partly_seen_neighbour_shares_with_the_target(paper):
+    """A tall cylinder in front of a short one (paper instance 5-3-2's objects 1 and 0): the short one's
+    conservative volume takes in the unseen space behind and over the tall one's observed top. That is the tall
+    one or nothing (objects do not stack), so the tall one's lift is not refused for it."""
+    from jaxrecon.planning.primitives import lift_sweep_problem
+
+    inst = paper.get("5-3-2")
+    instance = Instance(name="tall-in-front", n_objects=2, level=1, objects=(inst.objects[1], inst.objects[0]))
+    with World(instance, paper.shelf, paper.camera) as world:
+        b = Planner.create(world, seed=0).belief
+    c = np.asarray(order.status_codes(b.status))
+    assert c[0] == order.REVEALED and c[1] not in (order.REVEALED, order.RECONSTRUCTED)
+    assert lift_sweep_problem(b, 0, 0.02) == ""
+
+
 @pytest.mark.parametrize("phase", ["attach", "sensing"])
 def test_a_failure_after_the_attach_puts_the_object_back(scene, phase):
     """An injected failure right after the attach, or after the first sensing move: the object is put back where

@@ -87,7 +87,10 @@ def _activate_new(
     earlier frames saw it empty (:func:`_deep_free`, from their ``net_occluded`` (X, Y, Z) when given; this
     frame is fused next)."""
     n = config.n_max
-    new = (counts > 0) & (models.label < 0)
+    # A slot needs visible points for its grid's place: a mask of a few pixels may have none among the sampled
+    # pixels (visible_bounds' stride) or none with a depth return. It gets its slot in a later frame.
+    placeable = jnp.all(jnp.isfinite(lo), axis=-1) & jnp.all(jnp.isfinite(hi), axis=-1)
+    new = (counts > 0) & (models.label < 0) & placeable
     eye = jnp.eye(4, dtype=jnp.float32)
     T_new = jnp.tile(eye, (n, 1, 1)).at[:, :3, 3].set(_grid_centre_for(lo, hi, config))
     T = jnp.where(new[:, None, None], T_new, models.T_world_grid)

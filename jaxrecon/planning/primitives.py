@@ -416,7 +416,10 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     volume, the voxels from the column's top up by ``lift_m``, as whole cubes (their 8 corners), must not overlap
     any other object's plausible volume (looked up in its own grid, as :func:`extraction_problem` does) and
     (their 8 corners), stay out of never-observed-free workspace voxels other than this object's own volume.
-    (The grid is axis-aligned with world z.)
+    An object not yet reconstructed counts by its observed surface there (``volumes.surface_evidence``): the rest
+    of its volume is unseen space, which the never-observed-free test covers outside this object's own volume;
+    inside it (this object's unseen top, over an observed column) it is this object or nothing by the
+    assumption. (The grid is axis-aligned with world z.)
     """
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
@@ -436,7 +439,10 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
     signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
     corners = pts[:, None, :] + half * signs[None]
-    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
+    codes = np.asarray(order.status_codes(belief.status))
+    seen = np.asarray(volumes.surface_evidence(belief.models))
+    known = [vols[j] if codes[j] == order.RECONSTRUCTED else vols[j] & seen[j] for j in range(len(vols))]
+    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), known[j], corners)]
     if hit:
         return f"the voxels swept by the lift of object {slot} meet objects {hit}"
     net = np.asarray(belief.net_occluded) & ~workspace_cons(belief)[slot]
