@@ -308,3 +308,11 @@ def test_the_cup_zone_ignores_a_neighbours_unseen_voxels_near_the_target_only(pa
     assert (cons[o] & seen).sum() > 0 and np.all(zone[cons[o] & seen])
     assert np.all(zone[cons[o] & ~near])
     assert np.all(full[cons[o]]) and np.all(full[cons[t]])  # the rest of the robot: everything
+    # Holding the target: the same exemption only with held_touch (the lift and the pull).
+    for touch in (False, True):
+        checker.update(belief, held_slot=t, T_tcp_grid=np.eye(4), held_touch=touch)
+        zone = np.asarray(checker._zone_field.dist_m)[inner] == 0
+        assert (zone & exempt).any() != touch
+        assert np.all(zone[cons[o] & seen]) and not zone[cons[t] & ~near].any()
+    with pytest.raises(ShapeError, match="held_touch"):
+        checker.update(belief, held_touch=True)

@@ -35,8 +35,10 @@ Exemptions (all that is exempted, nothing else):
   observed surface of another object (``volumes.surface_evidence``) and reconstructed objects' volumes stay
   obstacles).
   The rest of the robot (every other sample) is checked against everything, the target included.
-  With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check. Without
-  either slot nothing is exempt.
+  With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check, and with
+  ``held_touch`` also, as for an approach, from the unseen voxels within ``touch_m`` of the held object's
+  volume at its belief pose (the lift and the straight pull, while the cup is still on the face it
+  touched). Without either slot nothing is exempt.
 * ``held_exempt`` (a workspace mask, only with ``held_slot``): belief obstacles inside it are not obstacles
   for the held object's voxels (the robot's capsules still meet them). The planner passes the held object's
   conservative volume at rest while lifting and extracting it (see :mod:`jaxrecon.planning.primitives`).
@@ -263,6 +265,7 @@ class BeliefCollisionChecker:
         T_tcp_grid=None,
         held_exempt=None,
         held_ignore_boxes=(),
+        held_touch: bool = False,
     ):
         """Rebuild the obstacle fields from a belief (once per belief). See the module docs.
 
@@ -275,6 +278,9 @@ class BeliefCollisionChecker:
             passes the held object's conservative volume at rest, for the lift and the extraction only.
           held_ignore_boxes: indices of shelf boxes (``ShelfGeometry.boxes``) not checked against the held object
             (only with ``held_slot``): the planner passes the boxes a lift or a pull along -x cannot approach.
+          held_touch: (only with ``held_slot``) the cup zone keeps the approach's exemption, around the held
+            object's volume at its belief pose (pass the belief with the held grid at rest): the cup is still on
+            the face it touched. The planner passes it for the lift and the straight pull (and their reverses).
         """
         n = belief.config.n_max
         for name, s in (("ignore_slot", ignore_slot), ("held_slot", held_slot)):
@@ -282,6 +288,8 @@ class BeliefCollisionChecker:
                 raise ShapeError(f"{name}: {s} is not a slot (n_max = {n})")
         if (held_slot is None) != (T_tcp_grid is None):
             raise ShapeError("T_tcp_grid: required with held_slot, and only then")
+        if held_touch and held_slot is None:
+            raise ShapeError("held_touch: only with held_slot")
         ws = belief.config.workspace
         if held_exempt is not None:
             held_exempt = np.asarray(held_exempt)
@@ -327,8 +335,10 @@ class BeliefCollisionChecker:
             self._held_field = distance.build(up, fine, HELD_FIELD_REFINE * pad, cap)
         self._cap_m = cap
         self._zone_field = self._full
-        if ignore_slot is not None:
-            near = np.asarray(distance.build(target, ws, 0, self.touch_m + ws.voxel_m).dist_m) <= self.touch_m
+        touched = ignore_slot if ignore_slot is not None else (held_slot if held_touch else None)
+        if touched is not None:
+            near = np.asarray(distance.build(cons_ws[int(touched)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
+            near = near <= self.touch_m
             unseen_others = others & ~_observed_others(belief, cons, keep, ws) if near.any() else others
             self._zone_field = distance.build((net & ~near) | (others & ~(near & unseen_others)), ws, pad, cap)
         self._held = None

@@ -94,6 +94,10 @@ def walk(ctx: Planner, qs: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: f
     return r.q, np.asarray(r.complete)
 
 
+#: :func:`family` tries this fraction of its seeds first and the rest only if none of those gives a family.
+FIRST_SEEDS_FRACTION = 0.25
+
+
 def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None) -> np.ndarray | None:
     """An end configuration at ``T_end``, free under the checker as configured, from which the straight chain
     end -> touch -> lift -> out is kinematically continuous and whose lift -> out walk keeps the robot clear of
@@ -101,7 +105,21 @@ def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_
     lifted pose from random seeds, keep the solutions whose walk reaches ``T_out``, walk them to ``T_touch``
     and on to ``T_end`` (all walks batched); nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
     placement, the retreat's end. ``end_walk_free`` ((M, 7) configurations -> (M,) bool), when given, must
-    also accept every configuration of the touch -> end walk (a filter: the executed line is checked again)."""
+    also accept every configuration of the touch -> end walk (a filter: the executed line is checked again).
+
+    ``n_seeds`` random IK seeds in all, in two batches: :data:`FIRST_SEEDS_FRACTION` of them, then (only if
+    that batch gave no family) the rest."""
+    first = max(1, int(round(FIRST_SEEDS_FRACTION * n_seeds)))
+    for n in (first, n_seeds - first):
+        if n > 0:
+            q = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free)
+            if q is not None:
+                return q
+    return None
+
+
+def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free) -> np.ndarray | None:
+    """:func:`family` from one batch of ``n_seeds`` random seeds."""
     kin = ctx.kin
     seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
     with ctx.timed("ik"):
@@ -256,12 +274,14 @@ def _check_for_extraction(ctx: Planner, p: Pick) -> None:
 
     The belief obstacles leave out the held object's volume at its rest pose (where the pick found it and the
     put-back returns it), as they did when the pull started: the object itself stands there at the ends of
-    these lines, and while it is out in front of the camera it hides its own former place from view."""
+    these lines, and while it is out in front of the camera it hides its own former place from view. The cup
+    zone keeps the approach's exemption around that volume (``held_touch``): the cup stays on the face it
+    touched."""
     everything = np.ones(ctx.belief.config.workspace.shape, bool)
     T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
     ctx.checker.update(
         set_grid_pose(ctx.belief, p.slot, T_rest), held_slot=p.slot, T_tcp_grid=ctx.T_tcp_grid,
-        held_exempt=everything, held_ignore_boxes=p.ignore_boxes,
+        held_exempt=everything, held_ignore_boxes=p.ignore_boxes, held_touch=True,
     )  # fmt: skip
 
 
