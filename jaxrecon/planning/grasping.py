@@ -3,8 +3,11 @@ the shelf (:func:`pick`); put it back where it stood (:func:`put_back`) or set i
 (:func:`place`). Used by ``reconstruct`` and ``rearrange`` (see :mod:`jaxrecon.planning.primitives` for the
 safety rules these follow).
 
-Every executed line is planned by ``MotionPlanner.cartesian_path`` (dense, re-checked) or ``MotionPlanner.plan``
-with the checker configured for what is held; the kinematic walks here (:func:`walk`) only choose IK families.
+Every executed motion is planned by ``MotionPlanner.plan`` or ``MotionPlanner.cartesian_path`` (dense, re-checked),
+or is a line of the pick's IK family (:func:`family_chain`: the kinematic walks of :func:`walk`, the same tracking
+as ``cartesian_path``) densified and re-checked (``Planner.checked``), always with the checker configured for what
+is held. Executing the family's own lines keeps the approach, the lift and the pull on the configurations the
+family was chosen for (re-tracking them from the pre-grasp could end in another posture at the touch).
 """
 
 from __future__ import annotations
@@ -98,28 +101,51 @@ def walk(ctx: Planner, qs: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: f
 FIRST_SEEDS_FRACTION = 0.25
 
 
+@dataclasses.dataclass(frozen=True)
+class Chain:
+    """A :func:`family`'s straight chain end -> touch -> lift -> out as joint paths (each (K, 7), tcp steps of at
+    most 5 mm, first to last configuration included): ``approach`` end -> touch, ``lift`` touch -> lift,
+    ``extract`` lift -> out. Kinematics only: a caller executes them after a dense re-check
+    (:meth:`Planner.checked`) with the checker configured for the line."""
+
+    approach: np.ndarray
+    lift: np.ndarray
+    extract: np.ndarray
+
+    @property
+    def q_end(self) -> np.ndarray:
+        return self.approach[0]
+
+
 def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None) -> np.ndarray | None:
-    """An end configuration at ``T_end``, free under the checker as configured, from which the straight chain
-    end -> touch -> lift -> out is kinematically continuous and whose lift -> out walk keeps the robot clear of
-    the shelf and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the
-    lifted pose from random seeds, keep the solutions whose walk reaches ``T_out``, walk them to ``T_touch``
-    and on to ``T_end`` (all walks batched); nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
+    """The end configuration of :func:`family_chain` (None if there is none)."""
+    chain = family_chain(ctx, T_lift, T_out, T_touch, T_end, n_seeds, end_walk_free)
+    return None if chain is None else chain.q_end
+
+
+def family_chain(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None) -> Chain | None:
+    """A chain end -> touch -> lift -> out whose end configuration at ``T_end`` is free under the checker as
+    configured, which is kinematically continuous and whose lift -> out walk keeps the robot clear of the shelf
+    and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the lifted pose
+    from random seeds, keep the solutions whose walk reaches ``T_out``, walk them to ``T_touch`` and on to
+    ``T_end`` (all walks batched); the end nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
     placement, the retreat's end. ``end_walk_free`` ((M, 7) configurations -> (M,) bool), when given, must
-    also accept every configuration of the touch -> end walk (a filter: the executed line is checked again).
+    also accept every configuration of the touch -> end walk, the touch included (a filter: the executed line
+    is checked again).
 
     ``n_seeds`` random IK seeds in all, in two batches: :data:`FIRST_SEEDS_FRACTION` of them, then (only if
     that batch gave no family) the rest."""
     first = max(1, int(round(FIRST_SEEDS_FRACTION * n_seeds)))
     for n in (first, n_seeds - first):
         if n > 0:
-            q = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free)
-            if q is not None:
-                return q
+            chain = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free)
+            if chain is not None:
+                return chain
     return None
 
 
-def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free) -> np.ndarray | None:
-    """:func:`family` from one batch of ``n_seeds`` random seeds."""
+def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free) -> Chain | None:
+    """:func:`family_chain` from one batch of ``n_seeds`` random seeds."""
     kin = ctx.kin
     seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
     with ctx.timed("ik"):
@@ -130,7 +156,8 @@ def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end
     touch, ok = walk(ctx, q_lift, T_lift, T_touch)
     q_lift, out, touch = q_lift[ok], out[ok], touch[ok]
     end, ok = walk(ctx, touch[:, -1], T_touch, T_end)
-    cands, out, walks = end[ok, -1], out[ok], end[ok]
+    q_lift, out, touch, walks = q_lift[ok], out[ok], touch[ok], end[ok]
+    cands = walks[:, -1]
     if len(cands) == 0:
         return None
     with ctx.timed("motion_planning"):
@@ -140,12 +167,16 @@ def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end
             free[np.flatnonzero(free)[walked.any(axis=1)]] = False
         if end_walk_free is not None and free.any():
             idx = np.flatnonzero(free)
-            good = np.asarray(end_walk_free(walks[idx].reshape(-1, kin.dof))).reshape(len(idx), -1).all(axis=1)
+            with_touch = np.concatenate([touch[idx, -1:], walks[idx]], axis=1)
+            good = np.asarray(end_walk_free(with_touch.reshape(-1, kin.dof))).reshape(len(idx), -1).all(axis=1)
             free[idx[~good]] = False
     if not free.any():
         return None
-    cands = cands[free]
-    return cands[np.argmin(np.linalg.norm(cands - ctx.env.robot.q_home, axis=1))]
+    idx = np.flatnonzero(free)
+    k = idx[np.argmin(np.linalg.norm(cands[idx] - ctx.env.robot.q_home, axis=1))]
+    approach = np.vstack([walks[k][::-1], touch[k, -1:]])  # end -> touch
+    lift = np.vstack([touch[k][::-1], q_lift[k : k + 1]])  # touch -> lift (the walk ran lift -> touch)
+    return Chain(approach=approach, lift=lift, extract=np.vstack([q_lift[k : k + 1], out[k]]))
 
 
 def out_distance(b: Belief, i: int, out_margin_m: float, T_world_grid=None) -> float:
@@ -194,21 +225,22 @@ def pick(
             ctx.checker.update(b)
 
     ctx.checker.update(b)
-    q_pre = family(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free)
-    if q_pre is None:
+    chain = family_chain(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free)
+    if chain is None:
         return None, f"no free pre-grasp of object {i} from which the extraction is reachable"
-    path, why = ctx.plan(q_pre, "to pre-grasp")
+    path, why = ctx.plan(chain.q_end, "to pre-grasp")
     if path is None:
         return None, why
     why = ctx.execute(path, f"to pre-grasp {i}")
     if why:
         return None, why
-    # Straight approach, the target exempt for the cup zone only.
+    # The chain's straight lines (the family's own configurations, re-checked densely): the approach and the lift
+    # with the target exempt for the cup zone only.
     ctx.checker.update(b, ignore_slot=i)
-    approach, why = ctx.line(T_touch, "approach")
+    approach, why = ctx.checked(chain.approach, "approach")
     if approach is None:
         return None, why
-    lift, why = ctx.line(T_lift, "lift", q_start=approach[-1])
+    lift, why = ctx.checked(chain.lift, "lift")
     if lift is None:
         return None, why
     why = lift_sweep_problem(b, i, cfg.lift_m)
@@ -239,7 +271,7 @@ def pick(
     why = ctx.execute(lift, f"lift {i}")
     if why:
         return fail(why)
-    extract, why = ctx.line(T_out, "extract")
+    extract, why = ctx.checked(chain.extract, "extract")
     if extract is None:
         return fail(why)
     p.extract = extract

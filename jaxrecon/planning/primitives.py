@@ -195,6 +195,16 @@ class Planner:
         qs = qs[free]
         return qs[np.argmin(np.linalg.norm(qs - q_seed, axis=1))]
 
+    def checked(self, path: np.ndarray, label: str) -> tuple[np.ndarray | None, str]:
+        """``path`` (K, 7) densified and checked with the checker as configured (``MotionPlanner.recheck``): the
+        dense path, or None and why (as :meth:`line` says it)."""
+        with self.timed("motion_planning"):
+            dense, free = self.motion.recheck(np.asarray(path, np.float64))
+        if free.all():
+            return dense, ""
+        first = int(np.flatnonzero(~free)[0])
+        return None, f"{label}: recheck_failed: {int((~free).sum())} of {len(dense)} waypoints collide, first {first}"
+
     def recheck(self, path: np.ndarray) -> bool:
         with self.timed("motion_planning"):
             return bool(np.all(self.checker.check(path).free))
