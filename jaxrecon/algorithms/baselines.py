@@ -32,7 +32,7 @@ from jaxrecon.algorithms.monotone import action_line, finish, start
 from jaxrecon.env import CameraInfo, Environment
 from jaxrecon.perception import order, volumes
 from jaxrecon.planning import placement
-from jaxrecon.planning.grasping import PlaceGoal, family, place_poses
+from jaxrecon.planning.grasping import PlaceGoal, place_poses, placement_end
 from jaxrecon.planning.primitives import (
     Planner,
     PrimitiveResult,
@@ -163,7 +163,7 @@ def _goal_at(ctx: Planner, j: int, xy_yaw, cfg: RearrangeConfig) -> PlaceGoal | 
     T_grid = np.asarray(b.models.T_world_grid[j], np.float64)
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid
     goal = place_poses(b, j, placement.placed_pose(T_grid, xy_yaw), T_tcp_grid, cfg)
-    q_end = family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, cfg.goal_seeds)
+    q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
     return None if q_end is None else dataclasses.replace(goal, q_end=q_end)
 
 

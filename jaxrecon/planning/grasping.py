@@ -410,6 +410,25 @@ def place_poses(b: Belief, slot: int, T_world_grid, T_tcp_grid, cfg: GraspConfig
     return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, None)
 
 
+def placement_end(ctx: Planner, j: int, goal: PlaceGoal, n_seeds: int) -> np.ndarray | None:
+    """``goal.q_end`` for setting ``j`` (not yet picked) down at ``goal``: the end configuration of a
+    :func:`family` of the placement whose retreat (rest -> retreat, the rest included) is free with ``j`` at the
+    goal and the cup zone exempt for it (a filter: :func:`place` checks the executed line again), or None. The
+    checker is left configured for the belief."""
+    b = ctx.belief
+    b_goal = set_grid_pose(b, j, goal.T_world_grid)
+
+    def retreat_free(qs: np.ndarray) -> np.ndarray:
+        ctx.checker.update(b_goal, ignore_slot=j)
+        try:
+            return np.asarray(ctx.checker.check(qs).free)
+        finally:
+            ctx.checker.update(b)
+
+    ctx.checker.update(b)
+    return family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free)
+
+
 def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     """Holding an object out of the shelf: carry it to ``goal.T_out`` (planned with the held checker), insert it
     straight along +x, lower and detach it, retreat along the tool axis. "" or why not (the message says
@@ -420,29 +439,33 @@ def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     why = rest_problem(ctx.belief, i, goal.T_world_grid, ctx.floor_band_m)
     if why:
         return f"placement: {why} (object still held)"
-    # The insertion's start: the goal family's configuration walked back up from the retreat pose and out.
+    # The goal family's lines, walked from its configuration at the retreat pose: retreat -> rest -> lift -> out.
+    # Executed reversed (out -> lift -> rest -> retreat), each densified and re-checked, so that the insertion,
+    # the lowering and the retreat stay on the configurations the family was chosen for.
     q = goal.q_end[None]
+    lines = []
     for T0, T1 in ((goal.T_retreat, goal.T_rest), (goal.T_rest, goal.T_lift), (goal.T_lift, goal.T_out)):
         path, ok = walk(ctx, q, T0, T1)
         if not ok[0]:
             return "the placement's IK family broke (object still held)"
+        lines.append(np.vstack([q, path[0]]))
         q = path[:, -1]
-    q_out = q[0]
+    back_up, up, out = lines
     ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
-    why = _plan_and_go(ctx, q_out, "to the placement", f"carry {i}")
+    why = _plan_and_go(ctx, out[-1], "to the placement", f"carry {i}")
     if why:
         return why + " (object still held)"
-    insert, why = ctx.line(goal.T_lift, "insert")
+    insert, why = ctx.checked(out[::-1], "insert")
     if insert is None:
         return why + " (object still held)"
     why = ctx.execute(insert, f"insert {i}")
     if why:
         return why + " (object still held)"
-    # The lowering: a straight line down to the rest pose, checked for the robot with the target exempt.
+    # The lowering, checked for the robot with the target exempt (the object where it is set down).
     saved = ctx.belief
     ctx.belief = set_grid_pose(ctx.belief, i, goal.T_world_grid)
     ctx.checker.update(ctx.belief, ignore_slot=i)
-    down, why = ctx.line(goal.T_rest, "lower", keep_orientation=False)  # ends at the planned rotation
+    down, why = ctx.checked(up[::-1], "lower")
     ctx.belief = saved
     if down is None:
         return why + " (object still held)"
@@ -450,7 +473,7 @@ def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     why = _lower_and_release(ctx, i, cfg, down, T_rest_grid, f"place {i}")
     if why:
         return why
-    retreat, why = ctx.line(goal.T_retreat, "retreat")
+    retreat, why = ctx.checked(back_up[::-1], "retreat")
     if retreat is None:
         return why + " (object placed)"
     return ctx.execute(retreat, f"retreat {i}")

@@ -26,10 +26,10 @@ from jaxrecon.planning import distance, placement
 from jaxrecon.planning.grasping import (
     GraspConfig,
     PlaceGoal,
-    family,
     pick,
     place,
     place_poses,
+    placement_end,
     put_back,
     recovery_note,
 )
@@ -287,10 +287,9 @@ def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig
         )
     if len(drawn) == 0:
         return None, f"no free placement of object {j} ({int(free.sum())} free cells)"
-    ctx.checker.update(b)
     for x, y, yaw in drawn[: cfg.ik_tries]:
         goal = place_poses(ctx.belief, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg)
-        q_end = family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, cfg.goal_seeds)
+        q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
         if q_end is not None:
             return dataclasses.replace(goal, q_end=q_end), ""
     return None, f"none of {min(len(drawn), cfg.ik_tries)} placements of object {j} is reachable by IK"
