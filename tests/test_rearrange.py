@@ -171,3 +171,35 @@ def test_the_tool_corridor_is_the_voxels_near_the_tools_lines():
     sure = np.abs(true - radius) > 1e-3  # away from the boundary (the brute force samples the lines)
     assert got[sure].sum() > 50 and np.array_equal(got[sure], true[sure] < radius)
     assert not got[face[0] + radius + 0.005 <= grid.centres_np()[..., 0]].any()  # nothing a radius behind the face
+
+
+def test_reveal_moves_the_reconstructed_objects_in_front_of_a_partly_seen_one(paper):
+    """Two boxes (marked reconstructed without sensing: their first-view volumes) hide most of a third one behind
+    the gap between them. ``reveal`` moves the ones in front of it out of its view, with zero ground-truth
+    collisions, and the third box is revealed."""
+    from jaxrecon.planning.rearrange import reveal
+
+    left = ObjectSpec("box", (0.06, -0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+    right = ObjectSpec("box", (0.06, 0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+    behind = ObjectSpec("box", (0.2, 0.0, 0.046), 0.0, size=(0.06, 0.06, 0.09))
+    instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(left, right, behind))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        c = codes(ctx)
+        labels = np.asarray(ctx.belief.models.label)
+        known = [int(s) for s in np.flatnonzero(labels >= 0)]
+        assert len(known) == 3
+        k = [s for s in known if c[s] == order.PARTIAL]
+        assert len(k) == 1, c
+        k = k[0]
+        status = ctx.belief.status
+        for s in known:
+            if s != k:
+                status = order.mark_reconstructed(status, s)
+        ctx.belief = dataclasses.replace(ctx.belief, status=status)
+        assert reveal(ctx, known[0] if known[0] != k else known[1]).status == "refused"  # not partly revealed
+        r = reveal(ctx, k)
+        assert world.audit.collisions == []
+        assert r.status == "ok", r.reason
+        assert r.details["moved"], r.details
+        assert codes(ctx)[k] == order.REVEALED

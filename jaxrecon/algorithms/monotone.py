@@ -8,9 +8,10 @@ N_F is reset. When N_F reaches :data:`ATTEMPTS` times the queue's length (every 
 since the last success, each given :data:`ATTEMPTS` tries: the primitives sample IK seeds, placements and
 plans, so a second try can succeed where the first did not) the run fails. Perception runs after every action
 (inside the primitives). When the queue is empty but occluded space is left (objects put back hide their
-own former place from the views made while they were held), up to :data:`VIS_MOVES` moves of reconstructed
-objects reveal it (the paper's vis_rearrange; the move that reveals the most, by the greedy baseline's
-estimate), and the queue is refilled from what they reveal. The algorithm does not know how many objects there
+own former place from the views made while they were held, or objects jointly hide another), up to
+:data:`VIS_MOVES` moves of reconstructed objects reveal it (the paper's vis_rearrange: the objects in front of a
+partly revealed one, else the move that reveals the most, by the greedy baseline's estimate), and the queue is
+refilled from what they reveal. The algorithm does not know how many objects there
 are: it succeeds when no known object is unreconstructed and no occluded space that could hide an object is
 left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs an object or
 counts a failure, and a failure streak ends the run.
@@ -27,6 +28,7 @@ from jaxrecon.algorithms import TIMING_KEYS, AlgorithmResult
 from jaxrecon.env import Environment
 from jaxrecon.perception import order, volumes
 from jaxrecon.planning.primitives import Planner, PrimitiveResult, rearrange, reconstruct
+from jaxrecon.planning.rearrange import reveal
 
 #: Remaining occlusion (outside the wall shell, m^3) at or under which nothing can hide: less than the interior
 #: (2 x 2 x 7 voxels of 1 cm) of the smallest benchmark object, 4 x 4 x 9 cm.
@@ -108,10 +110,24 @@ def _nothing_hidden(ctx: Planner) -> bool:
 
 
 def _reveal(ctx: Planner, tally: Tally, say) -> bool:
-    """With the queue empty and occlusion left: one move of a reconstructed object that reveals the most of it
-    (the paper's vis_rearrange, by the greedy baseline's estimate, at least ``HIDDEN_TOL_M3``). Whether it moved."""
+    """With the queue empty and occlusion left (the paper's vis_rearrange): move the reconstructed objects in front
+    of a partly revealed object out of its way (``rearrange.reveal``, the first such object for which that
+    works); else one move of a reconstructed object that reveals the most occluded volume (by the greedy
+    baseline's estimate, at least ``HIDDEN_TOL_M3``). Whether anything moved."""
     from jaxrecon.algorithms.baselines import greedy_move  # the baselines build on this module
 
+    codes = np.asarray(order.status_codes(ctx.belief.status))
+    known = np.asarray(ctx.belief.models.label) >= 0
+    for k in np.flatnonzero(known & (codes == order.PARTIAL)):
+        r = reveal(ctx, int(k))
+        if r.status == "refused":
+            continue
+        tally.add(r, rearrangement=True)
+        say(action_line(f"reveal({int(k)})", r))
+        if ctx.held_slot is not None:
+            return False
+        if r.ok or r.motions > 0:  # something moved: perceive and decide again
+            return True
     r = greedy_move(ctx, min_gain_m3=HIDDEN_TOL_M3)
     tally.add(r, rearrangement=True)
     say(action_line("reveal", r))
