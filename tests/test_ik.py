@@ -111,6 +111,22 @@ def test_ik_is_deterministic(kin):
     np.testing.assert_array_equal(a.pos_err_m, b.pos_err_m)
 
 
+def test_ik_takes_explicit_random_starts(robot, kin):
+    """``starts`` replaces the draw from ``rng_seed`` (``random_starts`` is that draw), so a subset of targets can
+    get the starts it has in a larger batch."""
+    T = shelf_targets(12, seed=4)
+    starts = kin.random_starts(12, 3, rng_seed=9)
+    assert starts.shape == (12, 3, 7) and np.all((starts >= robot.q_low) & (starts <= robot.q_high))
+    a, b = kin.ik(T, robot.q_home, restarts=3, rng_seed=9), kin.ik(T, robot.q_home, restarts=3, starts=starts)
+    np.testing.assert_array_equal(a.ok, b.ok)
+    np.testing.assert_array_equal(a.q, b.q)
+    rows = np.array([7, 2, 11])
+    sub = kin.ik(T[rows], robot.q_home, restarts=3, starts=starts[rows])
+    check_solutions(robot, sub, T[rows])
+    with pytest.raises(ValueError, match="starts"):
+        kin.ik(T, robot.q_home, restarts=2, starts=starts)
+
+
 def test_ik_axis_leaves_the_roll_free(robot, kin):
     p = shelf_targets(40, seed=3)[:, :3, 3]
     res = kin.ik_axis(p, INTO_SHELF, robot.q_home)

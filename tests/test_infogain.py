@@ -15,6 +15,7 @@ from jaxrecon.perception.belief import PerceptionConfig, init_belief
 from jaxrecon.perception.tsdf import object_grid
 from jaxrecon.perception.update import perceive
 from jaxrecon.planning.infogain import info_gain, info_gain_batch, sample_sensing_poses
+from jaxrecon.planning.kinematics import IKResult
 from sims.world import World
 
 SENSING_CENTRE = np.array([-0.25, 0.0, 0.16])  # in front of the opening, in the camera's view
@@ -128,6 +129,129 @@ def test_sampled_poses_are_bounded_rotations():
     yaw_x = np.arctan2(R[:, 1, 0], R[:, 0, 0])
     assert np.ptp(yaw_x) > 1.5 * math.pi  # yaw covers the circle
     np.testing.assert_array_equal(T[:, 3], np.broadcast_to([0, 0, 0, 1], (256, 4)))
+
+
+def test_sampled_poses_jitted_match_eager():
+    """The jitted sampler gives the poses of its eager evaluation (same key, float rounding apart), for typed and
+    raw keys, any ``n`` and the optional bounds."""
+    T0 = np.eye(4)
+    T0[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]
+    for key, n, kw in [
+        (jax.random.key(1), 256, {}),
+        (jax.random.PRNGKey(2), 5, {}),
+        (jax.random.key(3), 16, dict(max_tilt_rad=0.3, jitter_m=0.05)),
+    ]:
+        got = sample_sensing_poses(key, n, T0, SENSING_CENTRE, **kw)
+        with jax.disable_jit():
+            want = sample_sensing_poses(key, n, T0, SENSING_CENTRE, **kw)
+        assert got.shape == (n, 4, 4) and got.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
+
+
+class _FakeKin:
+    """IK stand-in: candidate k (its pose's x translation) is reachable iff k in ``reachable``; counts calls."""
+
+    def __init__(self, reachable):
+        self.reachable, self.batches = set(reachable), []
+
+    def fk(self, q):
+        return np.tile(np.eye(4), (len(q), 1, 1))
+
+    def random_starts(self, n, restarts, rng_seed):
+        return np.zeros((n, restarts, 7))
+
+    def ik(self, T, q_seed, restarts, starts):
+        assert starts.shape == (len(T), restarts, 7)
+        ids = np.rint(np.asarray(T)[:, 0, 3]).astype(int)
+        self.batches.append(ids.tolist())
+        ok = np.isin(ids, list(self.reachable))
+        q = np.where(ok[:, None], np.repeat(ids[:, None], 7, 1).astype(float), np.nan)
+        return IKResult(q, ok, np.zeros(len(ids)), np.zeros(len(ids)))
+
+
+class _FakeCtx:
+    """Just what ``sensing._sensing_pose`` uses of a Planner; q[0] of a solution is its candidate's index."""
+
+    def __init__(self, reachable, free, plannable):
+        self.kin, self.free, self.plannable = _FakeKin(reachable), set(free), set(plannable)
+        self.T_tcp_grid = np.eye(4)
+        self.rng = np.random.default_rng(0)
+        self.belief = type("B", (), {"models": type("M", (), {"tsdf": [0], "weight": [0], "grid": None})()})()
+        self.env = type("E", (), {"camera": None})()
+        self.checker = self
+        self.planned = []
+
+    def q(self):
+        return np.zeros(7)
+
+    def split_key(self):
+        return jax.random.key(0)
+
+    def timed(self, name):
+        import contextlib
+
+        return contextlib.nullcontext()
+
+    def check(self, qs):
+        return type("R", (), {"free": np.isin(qs[:, 0].astype(int), list(self.free))})()
+
+    def plan(self, q, label):
+        k = int(q[0])
+        self.planned.append(k)
+        return (np.array([q]), "") if k in self.plannable else (None, f"{label}: no plan to {k}")
+
+
+def _old_rule(gains, free, plannable, tries):
+    """The choice of the former ``_sensing_pose`` (IK on every candidate): the first plannable of the
+    ``tries`` best free candidates by gain (stable), or None."""
+    order = [int(k) for k in np.argsort(-np.asarray(gains), kind="stable") if k in free][:tries]
+    return next((k for k in order if k in plannable), None)
+
+
+def test_sensing_pose_solves_ik_only_for_the_best_candidates_by_gain(monkeypatch):
+    from jaxrecon.planning import sensing
+
+    n = 64
+    cands = np.tile(np.eye(4), (n, 1, 1))
+    cands[:, 0, 3] = np.arange(n)
+    monkeypatch.setattr(sensing, "sample_sensing_poses", lambda key, m, T, c: jnp.asarray(cands[:m], jnp.float32))
+    monkeypatch.setattr(sensing, "capacity_for", lambda t, w: 1)
+    monkeypatch.setattr(sensing.Camera, "from_info", staticmethod(lambda info: None))
+    rng = np.random.default_rng(5)
+    for trial in range(40):
+        gains = rng.integers(0, 12, n)  # many ties: the order among equal gains is the sampling order
+        monkeypatch.setattr(sensing, "info_gain_batch", lambda *a, g=gains, **k: jnp.asarray(g, jnp.int32))
+        reachable = set(rng.choice(n, int(rng.integers(0, n)), replace=False).tolist())
+        free = {k for k in reachable if rng.random() < 0.6}
+        plannable = {k for k in free if rng.random() < 0.7}
+        K = int(rng.choice([1, 3, 8, 32, 64, 100]))
+        tries = int(rng.choice([0, 1, 3]))
+        cfg = sensing.ReconstructConfig(candidates=n, ik_candidates=K, tries_per_waypoint=tries)
+        ctx = _FakeCtx(reachable, free, plannable)
+        path, why, gain = sensing._sensing_pose(ctx, 0, cfg, np.asarray(cfg.sensing_centre))
+        want = _old_rule(gains, free, plannable, tries)
+        got = None if path is None else int(path[0, 0])
+        assert got == want, (trial, K, tries)
+        assert (path is None) == bool(why) or (tries == 0 and not why)
+        if got is not None:
+            assert gain == gains[got]
+        # IK ran on batches of K in order of gain, none after the chosen candidate's batch.
+        by_gain = np.argsort(-gains, kind="stable")
+        seen = [k for b in ctx.kin.batches for k in b]
+        assert seen == by_gain[: len(seen)].tolist() and all(len(b) <= K for b in ctx.kin.batches)
+        if got is not None:
+            assert got in ctx.kin.batches[-1]
+        if not free:
+            assert len(seen) == n
+            assert why == f"none of {n} sensing candidates has a free IK solution ({len(reachable)} IK)"
+        assert len(ctx.planned) <= tries
+
+
+def test_sensing_config_refuses_an_empty_ik_batch():
+    from jaxrecon.planning.sensing import ReconstructConfig
+
+    with pytest.raises(ValueError, match="ik_candidates"):
+        ReconstructConfig(ik_candidates=0)
 
 
 def unseen_count(models, slot: int) -> int:

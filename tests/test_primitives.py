@@ -140,6 +140,41 @@ def test_the_lift_check_sees_an_object_observed_above_the_top(scene):
     assert f"meet objects [{k}]" in lift_sweep_problem(dataclasses.replace(b, models=models), 0, 0.02)
 
 
+def test_the_extraction_check_meets_a_neighbours_observed_surface_not_its_unseen_volume(scene):
+    """A slot not yet reconstructed, given object 0's grid and a block of voxels in front of object 0's face at
+    its height: observed there (surface evidence), the pull meets it; only unseen there (its conservative volume,
+    in space the workspace saw free), it does not: of such an object the sweep meets what was observed, and
+    the rest of its volume is never-observed-free space, tested as such."""
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning.primitives import extraction_hits, slot_points, with_grasp_cuts
+
+    _, ctx = scene
+    b = with_grasp_cuts(ctx.belief, 0, 0.16)
+    assert extraction_hits(b, 0, 0.02, ctx.floor_band_m)[:2] == ([], 0)
+    m = b.models
+    g = m.grid
+    opt = np.asarray(volumes.optimistic(m))[0]
+    front_x = slot_points(b, 0, opt)[:, 0].min()
+    c = g.centres_np() + np.asarray(m.T_world_grid[0])[:3, 3]
+    block = (c[..., 0] < front_x - 0.02) & (c[..., 0] > front_x - 0.04)
+    block &= (np.abs(c[..., 1]) < 0.01) & (np.abs(c[..., 2] - 0.046) < 0.01)
+    assert block.sum() > 0
+    k = int(np.flatnonzero(np.asarray(m.label) < 0)[0])
+
+    def with_block(tsdf_value: float, weight: float):
+        tsdf, w = np.array(m.tsdf), np.array(m.weight)
+        tsdf[k], w[k] = 1.0, 1.0
+        tsdf[k][block], w[k][block] = tsdf_value, weight
+        models = dataclasses.replace(
+            m, tsdf=jnp.asarray(tsdf), weight=jnp.asarray(w), label=m.label.at[k].set(k),
+            T_world_grid=m.T_world_grid.at[k].set(m.T_world_grid[0]),
+        )  # fmt: skip
+        return dataclasses.replace(b, models=models)
+
+    assert extraction_hits(with_block(-0.5, 1.0), 0, 0.02, ctx.floor_band_m)[0] == [k]
+    assert extraction_hits(with_block(1.0, 0.0), 0, 0.02, ctx.floor_band_m)[:2] == ([], 0)
+
+
 def test_the_lift_check_ignores_unseen_space_a_partly_seen_neighbour_shares_with_the_target(paper):
     """A tall cylinder in front of a short one (paper instance 5-3-2's objects 1 and 0): the short one's
     conservative volume takes in the unseen space behind and over the tall one's observed top. That is the tall
@@ -209,3 +244,22 @@ def test_dilate_mask_is_a_cube_grown_without_wrapping(r):
     lone = np.zeros((7, 6, 5), bool)
     lone[-1, 2, 2] = True
     assert not dilate_mask(lone, r)[0].any()
+
+
+def test_reconstruct_reveals_what_its_object_hid(paper):
+    """A box in the middle of the shelf hides a smaller one behind it. While the front box is held for sensing, its
+    shadow falls away from its former place (the sensing centre is mirrored to the other side), so the hidden box
+    is seen whole and revealed by the time the front one is back."""
+    front = ObjectSpec("box", (0.07, 0.0, 0.061), 0.0, size=(0.06, 0.06, 0.12))
+    behind = ObjectSpec("box", (0.21, 0.01, 0.046), 0.0, size=(0.05, 0.05, 0.09))
+    instance = Instance(name="hidden-behind", n_objects=2, level=2, objects=(front, behind))
+    with World(instance, paper.shelf, paper.camera) as world:
+        assert world.truth.visible_pixels()[1] == 0
+        ctx = Planner.create(world, seed=0)
+        r = reconstruct(ctx, 0)
+        assert r.status == "ok", r.reason
+        assert world.audit.collisions == []
+        c = codes(ctx)
+        assert c[0] == order.RECONSTRUCTED
+        hidden = [int(s) for s in np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0) if s != 0]
+        assert len(hidden) == 1 and c[hidden[0]] == order.REVEALED

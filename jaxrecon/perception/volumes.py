@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -232,10 +233,50 @@ def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
     return _front_index(np.asarray(surface_evidence(belief.models))[slot], slack=0)
 
 
+#: How many recent results :func:`plausible_volumes` keeps (each (n_max, X, Y, Z) bool, 1 MB by default).
+PLAUSIBLE_CACHE_SIZE = 2
+#: (weak reference to the belief, ids of its leaves, read-only result) of the latest calls, most recent last.
+_plausible_cache: list[tuple[weakref.ref, tuple[int, ...], np.ndarray]] = []
+
+
+def _cache_key(belief: Belief) -> tuple[int, ...] | None:
+    """The ids of the belief's leaves, or None (not cacheable) if one is not an immutable concrete jax array
+    (e.g. a numpy array, which could be changed in place, or a tracer)."""
+    leaves = jax.tree_util.tree_leaves(belief)
+    if not all(isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) for x in leaves):
+        return None
+    return tuple(map(id, leaves))
+
+
 def plausible_volumes(belief: Belief) -> np.ndarray:
     """(n_max, X, Y, Z) grid masks: each revealed or reconstructed object's conservative volume (in the shelf)
     cut to :func:`behind_observed` (moved or not: the cut lives in the grid frame); the others' (partly seen)
-    conservative volumes less the voxels another object was observed to fill (:func:`_minus_observed_others`)."""
+    conservative volumes less the voxels another object was observed to fill (:func:`_minus_observed_others`).
+
+    Cached by identity (the planner asks for the same belief many times): a call with the very same belief
+    object (``is``) as one of the last :data:`PLAUSIBLE_CACHE_SIZE` calls returns a copy of that result. A belief
+    is frozen and its jax-array leaves are immutable, so its volumes cannot change; beliefs with another kind of
+    leaf (numpy arrays) are not cached. The cache holds beliefs by weak reference and matches only a live
+    reference to the same object with the same leaves, so a new belief never gets an old result (even at a
+    recycled ``id``) and at most :data:`PLAUSIBLE_CACHE_SIZE` results are kept. Every call returns a fresh,
+    writable array that the caller may change freely."""
+    key = _cache_key(belief)
+    if key is not None:
+        for ref, ids, vols in _plausible_cache:
+            if ref() is belief and ids == key:
+                return vols.copy()
+    cons = _plausible_volumes(belief)
+    if key is not None and PLAUSIBLE_CACHE_SIZE > 0:
+        cached = cons.copy()
+        cached.flags.writeable = False
+        live = [e for e in _plausible_cache if e[0]() is not None]  # drop the entries of gone beliefs
+        live.append((weakref.ref(belief), key, cached))
+        _plausible_cache[:] = live[-PLAUSIBLE_CACHE_SIZE:]
+    return cons
+
+
+def _plausible_volumes(belief: Belief) -> np.ndarray:
+    """:func:`plausible_volumes` computed afresh."""
     cons = np.array(conservative_in_shelf(belief))
     codes = np.asarray(order.status_codes(belief.status))
     for s in np.flatnonzero(codes >= order.REVEALED):

@@ -139,11 +139,21 @@ def _info_gain(tsdf, weight, camera, T_world_grid, blocked, grid: VoxelGrid, f: 
     return _score(c, cons.reshape(-1), unseen.reshape(-1), camera, T_world_grid, blocked, f, tol_m)
 
 
+@jax.jit
+def _conservative_count(tsdf: jax.Array, weight: jax.Array) -> jax.Array:
+    return jnp.count_nonzero(_masks(tsdf, weight)[0])
+
+
 def capacity_for(tsdf, weight, bucket: int = 1024) -> int:
-    """Static capacity for :func:`info_gain_batch`: the conservative-voxel count rounded up to ``bucket``
-    (host-side; a few distinct values keep recompilation rare)."""
-    n = int(jnp.count_nonzero(_masks(jnp.asarray(tsdf), jnp.asarray(weight))[0]))
-    return max(bucket, int(math.ceil(n / bucket)) * bucket)
+    """Static capacity for :func:`info_gain_batch`: the conservative-voxel count rounded up to ``bucket`` times a
+    power of two, at most the grid's voxel count (host-side). Each capacity compiles the batch kernel once, so
+    geometric buckets bound the compilations of a process (7 for the default 40^3 grid) at the price of at most
+    twice the slots (the kernel's cost is about linear in them); the result does not depend on the capacity."""
+    n = int(_conservative_count(jnp.asarray(tsdf), jnp.asarray(weight)))
+    cap = int(bucket)
+    while cap < n:
+        cap *= 2
+    return max(min(cap, int(math.prod(jnp.shape(tsdf)))), n)
 
 
 def info_gain_batch(
@@ -173,7 +183,7 @@ def info_gain_batch(
         raise ValueError(f"poses: expected shape (M, 4, 4), got {jnp.shape(poses)}")
     if capacity is None:
         capacity = capacity_for(tsdf, weight)
-    elif not isinstance(tsdf, jax.core.Tracer) and capacity < capacity_for(tsdf, weight, bucket=1):
+    elif not isinstance(tsdf, jax.core.Tracer) and capacity < int(_conservative_count(tsdf, weight)):
         raise ValueError(f"capacity: {capacity} is below the conservative-voxel count")
     opts = tuple(sorted((compiler_options or {}).items()))
     fn = _batch_fn(grid, int(downsample), float(tol_voxels), int(capacity), batch_size, opts)
@@ -231,7 +241,21 @@ def sample_sensing_poses(
     ``centre_m`` (3,) plus a uniform offset in [-jitter_m, jitter_m]^3 (metres). ``centre_m`` should
     lie in front of the camera, e.g. (-0.25, 0, 0.16) in the shelf frame for the paper's camera.
     The held object's pose is then ``T_world_grid @ inv(T_object_grid)``.
+
+    The sampling runs as one jitted kernel (``n`` static: one compilation per candidate count).
     """
+    return _sample_sensing_poses(
+        key,
+        jnp.asarray(T_world_grid_now, jnp.float32),
+        jnp.asarray(centre_m, jnp.float32),
+        jnp.float32(max_tilt_rad),
+        jnp.float32(jitter_m),
+        n=int(n),
+    )
+
+
+@jax.jit(static_argnames=("n",))
+def _sample_sensing_poses(key, T_world_grid_now, centre_m, max_tilt_rad, jitter_m, n: int) -> jax.Array:
     k_yaw, k_dir, k_tilt, k_pos = jax.random.split(key, 4)
     yaw = jax.random.uniform(k_yaw, (n,), minval=0.0, maxval=2 * math.pi)
     phi = jax.random.uniform(k_dir, (n,), minval=0.0, maxval=2 * math.pi)
@@ -239,8 +263,8 @@ def sample_sensing_poses(
     offset = jax.random.uniform(k_pos, (n, 3), minval=-jitter_m, maxval=jitter_m)
     z_axis = jnp.array([0.0, 0.0, 1.0])
     horiz = jnp.stack([jnp.cos(phi), jnp.sin(phi), jnp.zeros_like(phi)], axis=-1)
-    R_now = jnp.asarray(T_world_grid_now, jnp.float32)[:3, :3]
+    R_now = T_world_grid_now[:3, :3]
     R = jax.vmap(lambda a, t, y: _rot(a, t) @ _rot(z_axis, y) @ R_now)(horiz, tilt, yaw)
     T = jnp.tile(jnp.eye(4, dtype=jnp.float32), (n, 1, 1))
-    T = T.at[:, :3, :3].set(R).at[:, :3, 3].set(jnp.asarray(centre_m, jnp.float32) + offset)
+    T = T.at[:, :3, :3].set(R).at[:, :3, 3].set(centre_m + offset)
     return T

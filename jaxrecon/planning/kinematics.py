@@ -203,6 +203,7 @@ class RobotKinematics:
         rng_seed: int = 0,
         pos_tol_m: float = POS_TOL_M,
         rot_tol_rad: float = ROT_TOL_RAD,
+        starts: np.ndarray | None = None,
     ) -> IKResult:
         """Joint configurations reaching full 6-D tcp poses.
 
@@ -214,6 +215,9 @@ class RobotKinematics:
           max_iterations: solver iterations per attempt.
           rng_seed: seed of the local generator of the random attempts.
           pos_tol_m, rot_tol_rad: acceptance tolerances (defaults 1 mm, 1 degree), checked with our FK.
+          starts: optional (B, restarts, dof) random starts to use instead of drawing them from ``rng_seed``
+            (e.g. rows of :meth:`random_starts` for a larger batch: a subset of targets then gets the starts it
+            would get in the whole batch).
 
         Returns:
           An :class:`IKResult`; unreachable targets are reported (``ok`` False, NaN row), never raised.
@@ -232,10 +236,17 @@ class RobotKinematics:
             pos_err = np.linalg.norm(T_all[..., :3, 3] - T[rows, None, :3, 3], axis=-1)
             return pos_err, rotation_angle(T_all[..., :3, :3], T[rows, None, :3, :3])
 
+        if starts is not None:
+            starts = _array(starts, (n, restarts, self.dof), "starts")
         q, pos_err, rot_err = self._attempts(
-            T, seeds, restarts, max_iterations, rng_seed, pos_tol_m, rot_tol_rad, errors
+            T, seeds, restarts, max_iterations, rng_seed, pos_tol_m, rot_tol_rad, errors, starts=starts
         )
         return self._choose(q, pos_err, rot_err, seeds, pos_tol_m, rot_tol_rad)
+
+    def random_starts(self, n: int, restarts: int, rng_seed: int) -> np.ndarray:
+        """(n, restarts, dof) random IK starts, uniform within the joint limits: those :meth:`ik` draws for ``n``
+        targets from ``rng_seed``."""
+        return np.random.default_rng(rng_seed).uniform(self.q_low, self.q_high, size=(n, restarts, self.dof))
 
     def ik_axis(
         self,
@@ -301,10 +312,12 @@ class RobotKinematics:
         rot_tol: float,
         errors: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
         group: int = 1,
+        starts: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Attempts at targets ``T_world`` (G * group, 4, 4), in groups of ``group`` consecutive targets.
 
-        Attempt 0 of each target starts at the seed (if any), the others uniformly within the joint limits.
+        Attempt 0 of each target starts at the seed (if any), the others uniformly within the joint limits
+        (:meth:`random_starts`, or the given ``starts`` (G * group, restarts, dof)).
         ``errors(T_all, rows)`` gives the (position, rotation) errors (k, A) of the FK poses ``T_all``
         (k, A, 4, 4) of the attempts of groups ``rows`` (k,). Groups with no accepted attempt (within the
         tolerances and limits) are solved again from the same starts with :data:`FALLBACK_OPTIONS`, their
@@ -318,8 +331,8 @@ class RobotKinematics:
         if not (pos_tol > 0 and rot_tol > 0):
             raise ValueError(f"pos_tol_m, rot_tol_rad: must be positive, got {pos_tol}, {rot_tol}")
         n = T_world.shape[0]
-        rng = np.random.default_rng(rng_seed)
-        starts = rng.uniform(self.q_low, self.q_high, size=(n, restarts, self.dof))
+        if starts is None:
+            starts = self.random_starts(n, restarts, rng_seed)
         if seeds is not None:
             starts = np.concatenate([seeds[:, None], starts], axis=1)
         g = n // group

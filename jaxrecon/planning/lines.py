@@ -535,8 +535,8 @@ class LineTracker:
             )
             q_last = qs[:, -1]
             out.append(qs)
-        q = jnp.concatenate(out, axis=1)
-        q = np.asarray(q, np.float64)[:B, :K]
+        # Joined on the host: a jnp.concatenate would compile once per (bucket, chunk count).
+        q = np.concatenate([np.asarray(x) for x in out], axis=1).astype(np.float64)[:B, :K]
         # float32-rounded limits can be ~1e-7 rad outside ours: clip onto ours, then verify in float64.
         return np.clip(q, self.chain.q_low, self.chain.q_high)
 

@@ -24,7 +24,12 @@ from jaxrecon.planning.primitives import (
     with_grasp_cuts,
 )
 
-SENSING_CENTRE = (-0.25, 0.0, 0.16)
+#: Where the held object's grid centre goes for sensing, metres (world): in front of the opening and to one side,
+#: y mirrored to the side away from the object's place (:func:`sensing_centre`). In front of the paper's camera
+#: (at y = 0, looking in along +x) a held object hides part of the shelf; at y = 0 that shadow covers the middle
+#: of the shelf, so an object taken from there would hide its own former place (and what stands behind it)
+#: from every view.
+SENSING_CENTRE = (-0.25, 0.2, 0.16)
 #: Where ``ReconstructConfig.fail_after`` may inject a failure (testing the recovery).
 FAIL_POINTS = ("", "attach", "extraction", "sensing")
 
@@ -41,6 +46,10 @@ class ReconstructConfig(GraspConfig):
     unseen_fraction: float = 0.25
     unseen_voxels: int = 40
     tries_per_waypoint: int = 3
+    #: IK (and the collision check) runs on the candidates in batches of this many, best info gain first, until a
+    #: batch holds a free solution (at most all ``candidates``): the same choice as solving all of them, the
+    #: highest-gain candidate with a free IK solution, for a fraction of the IK.
+    ik_candidates: int = 32
     sensing_centre: tuple = SENSING_CENTRE
     #: Testing only: fail on purpose right after this phase (one of ``FAIL_POINTS``; "" never), which exercises
     #: the recovery (the object is put back).
@@ -49,6 +58,8 @@ class ReconstructConfig(GraspConfig):
     def __post_init__(self):
         if self.fail_after not in FAIL_POINTS:
             raise ValueError(f"fail_after: expected one of {FAIL_POINTS}, got {self.fail_after!r}")
+        if self.ik_candidates < 1:
+            raise ValueError(f"ik_candidates: must be >= 1, got {self.ik_candidates}")
 
 
 def _done(ctx: Planner, status: str, reason: str, t0: float, **details) -> PrimitiveResult:
@@ -71,29 +82,34 @@ def holding(ctx: Planner) -> str:
     return ""
 
 
-def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig) -> tuple[np.ndarray | None, str, int]:
-    """(path to the best reachable, collision-free candidate by info gain, why not, its gain)."""
+def sensing_centre(cfg: ReconstructConfig, y_object_m: float) -> np.ndarray:
+    """(3,) ``cfg.sensing_centre`` with its y on the side away from ``y_object_m`` (the object's place; y = 0
+    counts as positive), metres, world frame."""
+    c = np.asarray(cfg.sensing_centre, np.float64).copy()
+    c[1] = -abs(c[1]) if y_object_m >= 0 else abs(c[1])
+    return c
+
+
+def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig, centre) -> tuple[np.ndarray | None, str, int]:
+    """(path to the best reachable, collision-free candidate by info gain, why not, its gain).
+
+    The info gain of every candidate comes first (one batched call); IK and the collision check then run on the
+    candidates in order of decreasing gain (ties: sampling order), ``cfg.ik_candidates`` at a time, and the
+    first ``cfg.tries_per_waypoint`` free ones in that order are planned to until a plan is found. The IK's
+    random starts are drawn for all candidates from one seed (one draw from ``ctx.rng``), each batch taking its
+    candidates' rows: a candidate starts where it would in one IK batch of all of them."""
     b, kin = ctx.belief, ctx.kin
     q = ctx.q()
     T_grid_now = kin.fk(q[None])[0] @ ctx.T_tcp_grid
     with ctx.timed("pose_generation"):
         cands = np.asarray(
-            sample_sensing_poses(ctx.split_key(), cfg.candidates, T_grid_now, jnp.asarray(cfg.sensing_centre)),
+            sample_sensing_poses(ctx.split_key(), cfg.candidates, T_grid_now, jnp.asarray(centre, jnp.float32)),
             np.float64,
         )
         for T in cands:  # re-orthonormalise the float32 rotations for IK
             u, _, vt = np.linalg.svd(T[:3, :3])
             T[:3, :3] = u @ vt
         T_tcp = cands @ np.linalg.inv(ctx.T_tcp_grid)
-    with ctx.timed("ik"):
-        ik = kin.ik(T_tcp, q_seed=q, restarts=2, rng_seed=int(ctx.rng.integers(1 << 30)))
-    ok = np.asarray(ik.ok)
-    with ctx.timed("pose_generation"):
-        free = np.zeros(len(cands), bool)
-        if ok.any():
-            free[ok] = ctx.checker.check(ik.q[ok]).free
-    if not free.any():
-        return None, f"none of {len(cands)} sensing candidates has a free IK solution ({int(ok.sum())} IK)", 0
     m = b.models
     with ctx.timed("info_gain"):
         gains = np.asarray(
@@ -102,14 +118,30 @@ def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig) -> tuple[np.ndar
                 capacity=capacity_for(m.tsdf[i], m.weight[i]),
             )
         )  # fmt: skip
-    score = np.where(free, gains, -1)
+    by_gain = np.argsort(-gains, kind="stable")
+    restarts = 2
+    starts = kin.random_starts(len(cands), restarts, int(ctx.rng.integers(1 << 30)))
+    n_ik = n_free = tries = 0
     reason = ""
-    for k in np.argsort(-score, kind="stable")[: cfg.tries_per_waypoint]:
-        if score[k] < 0:
+    for start in range(0, len(by_gain), cfg.ik_candidates):
+        idx = by_gain[start : start + cfg.ik_candidates]
+        with ctx.timed("ik"):
+            ik = kin.ik(T_tcp[idx], q_seed=q, restarts=restarts, starts=starts[idx])
+        ok = np.asarray(ik.ok)
+        with ctx.timed("pose_generation"):
+            free = np.zeros(len(idx), bool)
+            if ok.any():
+                free[ok] = ctx.checker.check(ik.q[ok]).free
+        n_ik, n_free = n_ik + int(ok.sum()), n_free + int(free.sum())
+        for k in np.flatnonzero(free)[: max(0, cfg.tries_per_waypoint - tries)]:  # by decreasing gain
+            tries += 1
+            path, reason = ctx.plan(ik.q[k], "to sensing pose")
+            if path is not None:
+                return path, "", int(gains[idx[k]])
+        if n_free and tries >= cfg.tries_per_waypoint:
             break
-        path, reason = ctx.plan(ik.q[k], "to sensing pose")
-        if path is not None:
-            return path, "", int(gains[k])
+    if n_free == 0:
+        return None, f"none of {len(cands)} sensing candidates has a free IK solution ({n_ik} IK)", 0
     return None, reason, 0
 
 
@@ -131,6 +163,7 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
             why = extraction_problem(b_cut, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return _done(ctx, "refused", why, t0)
+    centre = sensing_centre(cfg, float(grasp_point(ctx.belief, i)[1]))
     p, why = pick(ctx, i, cfg, fail_after_attach=cfg.fail_after == "attach", sweep_checked=True)
     if p is None:
         return _done(ctx, "failed", why + settle(ctx), t0, still_held=ctx.held_slot is not None)
@@ -154,7 +187,7 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
         if history[-1] <= target:
             break
         ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
-        path, why, gain = _sensing_pose(ctx, i, cfg)
+        path, why, gain = _sensing_pose(ctx, i, cfg, centre)
         if path is None:
             break
         why = ctx.execute(path, f"sense {i}")
