@@ -232,8 +232,9 @@ def test_check_compiles_once_per_batch_size(boxes, caplog):
     held = [int(s) for s in np.flatnonzero(np.asarray(belief.status.revealed))]
     assert len(held) == 2
 
-    def use(sizes, slot):
-        for kw in ({}, dict(ignore_slot=slot), dict(held_slot=slot, T_tcp_grid=np.eye(4))):
+    def use(sizes, slot, ignore_boxes=()):
+        held = dict(held_slot=slot, T_tcp_grid=np.eye(4), held_ignore_boxes=ignore_boxes)
+        for kw in ({}, dict(ignore_slot=slot), held):
             checker.update(belief, **kw)
             for B in sizes:
                 checker.check(qs[:B])
@@ -243,7 +244,8 @@ def test_check_compiles_once_per_batch_size(boxes, caplog):
     with jax.log_compiles(True), caplog.at_level(logging.WARNING):
         jax.jit(lambda x: x + 1)(np.float32(1))  # a new function: compiles (the log works)
         n_fresh = sum("Compiling" in r.getMessage() for r in caplog.records)
-        use([2, 3, 9, 40, 200, 600], held[1])  # other batch sizes, another held object (other voxel count)
+        # Other batch sizes, another held object (other voxel count), shelf boxes left out of the held check.
+        use([2, 3, 9, 40, 200, 600], held[1], ignore_boxes=(0, 2))
     compiles = [r.getMessage()[:80] for r in caplog.records if "Compiling" in r.getMessage()]
     assert n_fresh >= 1 and len(compiles) == n_fresh, compiles
 

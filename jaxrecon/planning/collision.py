@@ -323,7 +323,10 @@ class BeliefCollisionChecker:
             raise ShapeError(f"held_ignore_boxes: {ignore} are not all shelf box indices (< {len(self._boxes_np)})")
         keep_boxes = [k for k in range(len(self._boxes_np)) if k not in ignore]
         self._held_boxes_np = self._boxes_np[keep_boxes]
-        self._held_boxes = jax.device_put(self._held_boxes_np.astype(np.float32))
+        # The kernel gets every box (a static count: one compilation), the ignored ones emptied (lo +inf, hi -inf).
+        boxes = self._boxes_np.copy()
+        boxes[ignore] = [np.full(3, np.inf), np.full(3, -np.inf)]
+        self._held_boxes = jax.device_put(boxes.astype(np.float32))
         if held_slot is not None:  # at half the workspace voxel: the held check's distance bound is twice as tight
             held_obstacles = (net | others | target) & (True if held_exempt is None else ~held_exempt)
             fine = VoxelGrid(
