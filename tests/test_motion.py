@@ -127,9 +127,12 @@ def test_impossible_queries_fail_with_a_status(scene):
     assert r.status == "start_invalid"
     r = planner.plan(q_home, world.robot.q_high + 0.1)
     assert r.status == "goal_invalid" and "limits" in r.reason
-    # A valid goal with a tiny time limit: returns a failure status, never hangs.
+    # A valid goal with no time: a failure status, no attempt. With a tiny limit (RRTConnect gets at least 1 ms),
+    # either a checked path or a failure status, never a hang.
+    r = planner.plan(q_home, q_pre, time_limit_s=0.0, seed=0)
+    assert r.status == "no_path" and r.path is None and r.attempts == 0
     r = planner.plan(q_home, q_pre, time_limit_s=1e-4, seed=0)
-    assert r.status == "no_path" and r.path is None
+    assert (r.status == "ok" and r.path is not None) or (r.status == "no_path" and r.path is None), r.status
     # A cartesian line through the object stops at the re-check.
     checker.update(belief, ignore_slot=slot)
     try:

@@ -221,8 +221,11 @@ def test_an_object_next_to_the_robot_is_not_revealed_from_that_frame(paper):
         codes = np.asarray(O.status_codes(at_home))
         covered = 0
         for i in np.flatnonzero(codes[: instance.n_objects] == O.REVEALED):
-            x, y, z = instance.objects[i].position
-            q = solve_tool_ik(w.model, np.array([x - 0.09, y, z]), np.array([1.0, 0.0, 0.0]), q0=w.q, restarts=30)
+            o = instance.objects[i]
+            x, y, z = o.position
+            front = x - (o.size[0] / 2 if o.size is not None else o.radius)
+            # The cup 1.5 cm in front of the face: the 2.5 cm cup hides part of it.
+            q = solve_tool_ik(w.model, np.array([front - 0.015, y, z]), np.array([1.0, 0.0, 0.0]), q0=w.q, restarts=30)
             assert q is not None
             w.truth.set_configuration(q)
             obs = w.observe()
