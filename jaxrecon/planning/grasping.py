@@ -216,14 +216,7 @@ def pick(
     if why:
         return None, why
 
-    def approach_free(qs: np.ndarray) -> np.ndarray:
-        """The approach's checker (the target exempt for the cup zone only), then back to the strict one."""
-        ctx.checker.update(b, ignore_slot=i)
-        try:
-            return np.asarray(ctx.checker.check(qs).free)
-        finally:
-            ctx.checker.update(b)
-
+    approach_free = touch_filter(ctx, b, i, b)  # the approach's checker: the target exempt for the cup zone only
     ctx.checker.update(b)
     chain = family_chain(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free)
     if chain is None:
@@ -416,17 +409,24 @@ def placement_end(ctx: Planner, j: int, goal: PlaceGoal, n_seeds: int) -> np.nda
     goal and the cup zone exempt for it (a filter: :func:`place` checks the executed line again), or None. The
     checker is left configured for the belief."""
     b = ctx.belief
-    b_goal = set_grid_pose(b, j, goal.T_world_grid)
+    retreat_free = touch_filter(ctx, set_grid_pose(b, j, goal.T_world_grid), j, b)
+    ctx.checker.update(b)
+    return family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free)
 
-    def retreat_free(qs: np.ndarray) -> np.ndarray:
-        ctx.checker.update(b_goal, ignore_slot=j)
+
+def touch_filter(ctx: Planner, b_touch: Belief, slot: int, b_after: Belief):
+    """A filter ((M, 7) configurations -> (M,) bool) for :func:`family`'s ``end_walk_free``: free under the checker
+    on ``b_touch`` with the cup zone exempt for ``slot`` (touching it); the checker is configured for ``b_after``
+    again after each call."""
+
+    def free(qs: np.ndarray) -> np.ndarray:
+        ctx.checker.update(b_touch, ignore_slot=slot)
         try:
             return np.asarray(ctx.checker.check(qs).free)
         finally:
-            ctx.checker.update(b)
+            ctx.checker.update(b_after)
 
-    ctx.checker.update(b)
-    return family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free)
+    return free
 
 
 def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
