@@ -140,11 +140,9 @@ def test_the_lift_check_sees_an_object_observed_above_the_top(scene):
     assert f"meet objects [{k}]" in lift_sweep_problem(dataclasses.replace(b, models=models), 0, 0.02)
 
 
-def test_the_extraction_check_meets_a_neighbours_observed_surface_not_its_unseen_volume(scene):
-    """A slot not yet reconstructed, given object 0's grid and a block of voxels in front of object 0's face at
-    its height: observed there (surface evidence), the pull meets it; only unseen there (its conservative volume,
-    in space the workspace saw free), it does not: of such an object the sweep meets what was observed, and
-    the rest of its volume is never-observed-free space, tested as such."""
+def test_the_extraction_check_meets_a_neighbours_observed_surface(scene):
+    """A slot not yet reconstructed, given object 0's grid and a block of voxels observed in front of object 0's
+    face at its height: the pull meets it."""
     from jaxrecon.perception import volumes
     from jaxrecon.planning.primitives import extraction_hits, slot_points, with_grasp_cuts
 
@@ -172,22 +170,6 @@ def test_the_extraction_check_meets_a_neighbours_observed_surface_not_its_unseen
         return dataclasses.replace(b, models=models)
 
     assert extraction_hits(with_block(-0.5, 1.0), 0, 0.02, ctx.floor_band_m)[0] == [k]
-    assert extraction_hits(with_block(1.0, 0.0), 0, 0.02, ctx.floor_band_m)[:2] == ([], 0)
-
-
-def test_the_lift_check_ignores_unseen_space_a_partly_seen_neighbour_shares_with_the_target(paper):
-    """A tall cylinder in front of a short one (paper instance 5-3-2's objects 1 and 0): the short one's
-    conservative volume takes in the unseen space behind and over the tall one's observed top. That is the tall
-    one or nothing (objects do not stack), so the tall one's lift is not refused for it."""
-    from jaxrecon.planning.primitives import lift_sweep_problem
-
-    inst = paper.get("5-3-2")
-    instance = Instance(name="tall-in-front", n_objects=2, level=1, objects=(inst.objects[1], inst.objects[0]))
-    with World(instance, paper.shelf, paper.camera) as world:
-        b = Planner.create(world, seed=0).belief
-    c = np.asarray(order.status_codes(b.status))
-    assert c[0] == order.REVEALED and c[1] not in (order.REVEALED, order.RECONSTRUCTED)
-    assert lift_sweep_problem(b, 0, 0.02) == ""
 
 
 @pytest.mark.parametrize("phase", ["attach", "sensing"])

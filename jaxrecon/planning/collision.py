@@ -29,16 +29,10 @@ Exemptions (all that is exempted, nothing else):
   4 cm) of the tcp. With ``ignore_slot`` set (the target of an approach), the cup zone is checked
   against the other objects' conservative volumes and against never-observed-free voxels farther than
   ``touch_m`` (default 2 cm) from the target's conservative volume, but not against the target itself
-  nor the unobserved voxels within ``touch_m`` of it (its surface voxels, which the cup must touch),
-  whether or not they lie in an unreconstructed object's conservative volume (the unseen part of a partly
-  seen object beside or behind the target is unobserved space like any other; the voxels near an
-  observed surface of another object (``volumes.surface_evidence``) and reconstructed objects' volumes stay
-  obstacles).
+  nor the unobserved voxels within ``touch_m`` of it (its surface voxels, which the cup must touch).
   The rest of the robot (every other sample) is checked against everything, the target included.
-  With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check, and with
-  ``held_touch`` also, as for an approach, from the unseen voxels within ``touch_m`` of the held object's
-  volume at its belief pose (the lift and the straight pull, while the cup is still on the face it
-  touched). Without either slot nothing is exempt.
+  With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check. Without
+  either slot nothing is exempt.
 * ``held_exempt`` (a workspace mask, only with ``held_slot``): belief obstacles inside it are not obstacles
   for the held object's voxels (the robot's capsules still meet them). The planner passes the held object's
   conservative volume at rest while lifting and extracting it (see :mod:`jaxrecon.planning.primitives`).
@@ -56,7 +50,7 @@ import mujoco
 import numpy as np
 
 from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
-from jaxrecon.perception import order, volumes
+from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning import collision_np, distance
@@ -265,7 +259,6 @@ class BeliefCollisionChecker:
         T_tcp_grid=None,
         held_exempt=None,
         held_ignore_boxes=(),
-        held_touch: bool = False,
     ):
         """Rebuild the obstacle fields from a belief (once per belief). See the module docs.
 
@@ -278,9 +271,6 @@ class BeliefCollisionChecker:
             passes the held object's conservative volume at rest, for the lift and the extraction only.
           held_ignore_boxes: indices of shelf boxes (``ShelfGeometry.boxes``) not checked against the held object
             (only with ``held_slot``): the planner passes the boxes a lift or a pull along -x cannot approach.
-          held_touch: (only with ``held_slot``) the cup zone keeps the approach's exemption, around the held
-            object's volume at its belief pose (pass the belief with the held grid at rest): the cup is still on
-            the face it touched. The planner passes it for the lift and the straight pull (and their reverses).
         """
         n = belief.config.n_max
         for name, s in (("ignore_slot", ignore_slot), ("held_slot", held_slot)):
@@ -288,8 +278,6 @@ class BeliefCollisionChecker:
                 raise ShapeError(f"{name}: {s} is not a slot (n_max = {n})")
         if (held_slot is None) != (T_tcp_grid is None):
             raise ShapeError("T_tcp_grid: required with held_slot, and only then")
-        if held_touch and held_slot is None:
-            raise ShapeError("held_touch: only with held_slot")
         ws = belief.config.workspace
         if held_exempt is not None:
             held_exempt = np.asarray(held_exempt)
@@ -338,12 +326,9 @@ class BeliefCollisionChecker:
             self._held_field = distance.build(up, fine, HELD_FIELD_REFINE * pad, cap)
         self._cap_m = cap
         self._zone_field = self._full
-        touched = ignore_slot if ignore_slot is not None else (held_slot if held_touch else None)
-        if touched is not None:
-            near = np.asarray(distance.build(cons_ws[int(touched)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
-            near = near <= self.touch_m
-            unseen_others = others & ~_observed_others(belief, cons, keep, ws) if near.any() else others
-            self._zone_field = distance.build((net & ~near) | (others & ~(near & unseen_others)), ws, pad, cap)
+        if ignore_slot is not None:
+            near = np.asarray(distance.build(target, ws, 0, self.touch_m + ws.voxel_m).dist_m) <= self.touch_m
+            self._zone_field = distance.build((net & ~near) | others, ws, pad, cap)
         self._held = None
         self._fast = None
         if held_slot is not None:
@@ -485,18 +470,6 @@ class BeliefCollisionChecker:
                 self._cap_m,
             )
         return samples, held
-
-
-def _observed_others(belief: Belief, cons: np.ndarray, keep: np.ndarray, ws: VoxelGrid) -> np.ndarray:
-    """(X, Y, Z) bool: the workspace voxels (covering) of the kept slots' observed surfaces
-    (``volumes.surface_evidence``), and the whole volume (``cons``, (n_max, ...) grid masks) of the kept slots
-    that are reconstructed."""
-    codes = np.asarray(order.status_codes(belief.status))
-    rec = codes == order.RECONSTRUCTED
-    seen = np.array(volumes.surface_evidence(belief.models))
-    seen[rec] = np.asarray(cons)[rec]
-    seen[~keep] = False
-    return np.any(np.asarray(volumes.in_workspace(belief.models, jnp.asarray(seen), ws, cover=True)), axis=0)
 
 
 def _quat_axis(quat: np.ndarray) -> np.ndarray:

@@ -15,12 +15,11 @@ never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is 
   the held-object checker: at rest the held volume's bottom voxels straddle the floor. It is checked instead
   by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
   pose by the held check, and (c) :func:`lift_sweep_problem` (objects do not stack: nothing may be seen above
-  the observed top). During both the cup zone keeps the approach's exemption (``held_touch``).
+  the observed top).
 * Held-volume exemption along the lift and the extraction (and their reverses when putting back): the space the
   held volume sweeps on these two lines is checked before anything moves, cube by cube, against every other
-  object's volume (of an object not yet reconstructed, its observed part: the rest of its volume is
-  never-observed-free space and checked as such) and never-observed-free space outside the held object's own
-  rest volume (:func:`extraction_problem`, a 6 mm margin); the checker then
+  object's volume and never-observed-free space outside the held object's own rest volume
+  (:func:`extraction_problem`, a 6 mm margin); the checker then
   checks the held volume on these lines against the shelf and the robot only (``held_exempt``), not again
   against belief obstacles, with its clearance made for arbitrary motions (up to 2-3 cm with the distance
   bound's slack). The robot itself is checked against everything. This rests on the paper's extraction
@@ -307,8 +306,7 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     object, so a cube still wholly behind its row's front (:func:`volumes.observed_front_index`) is the lifted
     object's own space. Every other swept cube (in front of the lifted object) must not meet another object's
     plausible volume (looked up at the cube's 8 corners, a hair inside: two axis-aligned cubes of one size
-    overlap iff a corner of one lies in the other; other grids are the same size; of an object not yet
-    reconstructed only its observed part counts, :func:`_known_volumes`) nor a never-observed-free
+    overlap iff a corner of one lies in the other; other grids are the same size) nor a never-observed-free
     workspace voxel outside the object's own rest volume (looked up at the cube's 8 corners; the floor band
     cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption). Along these two
     lines the held checker relies on this check for the held volume against belief obstacles (module docs).
@@ -319,25 +317,10 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     rest_ws = workspace_cons(belief)[slot]
     ws = belief.config.workspace
     net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
-    others = _known_volumes(belief, vols)
-    others[slot] = vols[slot]  # the swept volume itself
     front = volumes.observed_front_index(belief, slot)
     if front is None:  # a turned grid: its rows are not along the pull; sweep cube by cube
-        return _extraction_hits_cubes(belief, slot, lift_m, others, net)
-    return _extraction_hits_rows(belief, slot, lift_m, others, net, front)
-
-
-def _known_volumes(belief: Belief, vols: np.ndarray) -> np.ndarray:
-    """(n_max, X, Y, Z) what a sweep may not meet of each object: a reconstructed object's plausible volume
-    (``vols``), and of an object not yet reconstructed the part observed (``volumes.surface_evidence``); the rest of
-    its volume is never-observed-free space, which the sweeps test in the workspace outside the moving object's
-    own volume (inside it, the moving object or nothing by the assumptions: objects do not stack and lie in the
-    sweep of their visible surface)."""
-    codes = np.asarray(order.status_codes(belief.status))
-    known = np.asarray(vols) & np.asarray(volumes.surface_evidence(belief.models))
-    rec = codes == order.RECONSTRUCTED
-    known[rec] = np.asarray(vols)[rec]
-    return known
+        return _extraction_hits_cubes(belief, slot, lift_m, vols, net)
+    return _extraction_hits_rows(belief, slot, lift_m, vols, net, front)
 
 
 def _extraction_hits_rows(belief: Belief, slot: int, lift_m: float, vols, net, front) -> tuple[list, int, str]:
@@ -444,10 +427,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     volume, the voxels from the column's top up by ``lift_m``, as whole cubes (their 8 corners), must not overlap
     any other object's plausible volume (looked up in its own grid, as :func:`extraction_problem` does) and
     (their 8 corners), stay out of never-observed-free workspace voxels other than this object's own volume.
-    An object not yet reconstructed counts by its observed surface there (``volumes.surface_evidence``): the rest
-    of its volume is unseen space, which the never-observed-free test covers outside this object's own volume;
-    inside it (this object's unseen top, over an observed column) it is this object or nothing by the
-    assumption. (The grid is axis-aligned with world z.)
+    (The grid is axis-aligned with world z.)
     """
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
@@ -467,8 +447,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
     signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
     corners = pts[:, None, :] + half * signs[None]
-    known = _known_volumes(belief, vols)
-    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), known[j], corners)]
+    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
     if hit:
         return f"the voxels swept by the lift of object {slot} meet objects {hit}"
     net = np.asarray(belief.net_occluded) & ~workspace_cons(belief)[slot]

@@ -22,7 +22,7 @@ import numpy as np
 from jaxrecon.env import CameraInfo
 from jaxrecon.perception import order, volumes
 from jaxrecon.perception.belief import Belief
-from jaxrecon.planning import distance, placement
+from jaxrecon.planning import placement
 from jaxrecon.planning.grasping import (
     GraspConfig,
     PlaceGoal,
@@ -184,14 +184,13 @@ def _centre_sampled(belief: Belief) -> np.ndarray:
 
 def blockers(
     belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02, floor_band_m: float = 0.0, max_depth_m=None,
-    corridor_m: float = TOOL_CORRIDOR_M, touch_m: float = 0.02,
+    corridor_m: float = TOOL_CORRIDOR_M,
 ) -> tuple[list[int], dict]:  # fmt: skip
     """(slots to move for ``i``, details). Volumes: :func:`volumes.plausible_volumes` (revealed and reconstructed
     objects' conservative volumes cut to where the object can be), by voxel centres.
 
     To move: every object whose volume meets ``i``'s sweep or its tool corridor (:func:`tool_corridor`, radius
-    ``corridor_m``; an unreconstructed object's unseen voxels within ``touch_m`` of ``i``'s volume do not count,
-    as the checker's cup zone does not count them: ``collision.BeliefCollisionChecker``), or that its extraction
+    ``corridor_m``, outside ``i``'s own volume), or that its extraction
     check meets (``primitives.extraction_hits`` on the belief as the pick will carry it,
     :func:`primitives.with_grasp_cuts` with ``max_depth_m``; None: no cut), and every reconstructed object whose
     volume meets its vision cone.
@@ -205,7 +204,7 @@ def blockers(
     active = [int(j) for j in np.flatnonzero(np.asarray(belief.models.label) >= 0) if j != i]
     b_cut = belief if max_depth_m is None else with_grasp_cuts(belief, i, max_depth_m)
     met = set(extraction_hits(b_cut, i, lift_m, floor_band_m)[0])
-    corridor = _corridor_obstacles(belief, i, cons_ws, codes, lift_m, corridor_m, touch_m)
+    corridor = _corridor_obstacles(belief, i, cons_ws, lift_m, corridor_m)
     in_sweep = [j for j in active if np.any(cons_ws[j] & sweep) or j in met or np.any(corridor[j])]
     sweep = sweep | np.any(corridor, axis=0)
     in_cone = [j for j in active if j not in in_sweep and np.any(cons_ws[j] & cone)]
@@ -219,25 +218,17 @@ def blockers(
     }
 
 
-def _corridor_obstacles(belief: Belief, i: int, cons_ws, codes, lift_m: float, corridor_m: float, touch_m: float):
+def _corridor_obstacles(belief: Belief, i: int, cons_ws, lift_m: float, corridor_m: float):
     """(n_max, X, Y, Z) bool: each object's volume voxels (``cons_ws``, by centres) in ``i``'s tool corridor and
-    outside ``i``'s own volume (where the tool does not go); for unreconstructed objects only those that were
-    observed (surface evidence) or lie farther than ``touch_m`` from ``i``'s volume."""
+    outside ``i``'s own volume (where the tool does not go)."""
     out = np.zeros_like(cons_ws)
     face = grasp_point(belief, i)
     if face is None or corridor_m <= 0:
         return out
     ws = belief.config.workspace
     corridor = tool_corridor(ws.centres_np(), ws.voxel_m, face, lift_m, corridor_m)
-    own = cons_ws[i]
-    out[:] = cons_ws & (corridor & ~own)[None]
+    out[:] = cons_ws & (corridor & ~cons_ws[i])[None]
     out[i] = False
-    unrec = [j for j in np.flatnonzero(out.any(axis=(1, 2, 3))) if codes[j] != order.RECONSTRUCTED]
-    if unrec:
-        near = np.asarray(distance.build(own, ws, 0, touch_m + ws.voxel_m).dist_m) <= touch_m
-        seen = workspace_cons(belief, np.asarray(volumes.surface_evidence(belief.models)))
-        for j in unrec:
-            out[j] &= ~near | seen[j]
     return out
 
 
