@@ -118,6 +118,39 @@ def test_held_blocks_never_skip_a_voxel_near_the_field():
     np.testing.assert_array_equal(got, want)  # the stages are exact: the shortcut only skips far blocks
 
 
+def test_the_held_fields_cap_loses_no_test():
+    # A held field capped at held_field_cap_m (and padded to it) decides the held voxels' clearance as the same
+    # field with a large cap does: the 8-centre bound of check and the numpy blocks alike, on a 5 mm field.
+    rng = np.random.default_rng(4)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.005, (40, 40, 40))
+    mask = rng.random(grid.shape) < 0.002
+    clear = 0.5 * np.sqrt(3) * 0.01 + 0.005
+    cap = collision_np.held_field_cap_m(clear, grid.voxel_m)
+    assert cap < 0.08
+    tight = distance.build(mask, grid, pad=int(np.ceil(cap / grid.voxel_m)) + 1, cap_m=cap)
+    loose = distance.build(mask, grid, pad=30, cap_m=0.15)
+    pts = rng.uniform(-0.1, 0.3, (20000, 3)).astype(np.float32)
+    got, want = (np.asarray(distance.lower_bound(f, pts)) < clear for f in (tight, loose))
+    assert want.sum() > 500 and (~want).sum() > 500
+    np.testing.assert_array_equal(got, want)
+    cube = np.stack(np.meshgrid(*[np.arange(5) * 0.01] * 3, indexing="ij"), -1).reshape(-1, 3)
+    none = np.zeros((0,))
+    args = (np.zeros((0, 2, 3)), none, none.astype(bool), np.zeros((2, 0, 3)))
+    held_tight = collision_np.HeldObject(cube, clear, collision_np.NpField.of(tight), *args, cap)
+    held_loose = collision_np.HeldObject(cube, clear, collision_np.NpField.of(loose), *args, 0.15)
+    assert held_tight._blocks_vs_field
+    hits = []
+    for _ in range(300):
+        T = np.eye(4)
+        T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        T[:3, 3] = rng.uniform(-0.05, 0.25, 3)
+        seg = np.zeros((0, 3))
+        hits.append((held_tight.hits(T, seg, seg), held_loose.hits(T, seg, seg)))
+    hits = np.array(hits)
+    assert hits[:, 1].sum() > 30 and (~hits[:, 1]).sum() > 30
+    np.testing.assert_array_equal(hits[:, 0], hits[:, 1])
+
+
 def test_robot_samples_match_the_exact_bound_per_field():
     # Two capsule axes sampled every 5 mm, one set against each of two fields: the staged test against the
     # exact 8-centre bound of every sample.

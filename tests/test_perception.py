@@ -13,6 +13,7 @@ import dataclasses
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -414,3 +415,22 @@ def test_plausible_volumes_are_cached_per_belief_object(paper, monkeypatch):
         gc.collect()
         np.testing.assert_array_equal(volumes.plausible_volumes(dataclasses.replace(b1)), fresh1)
     assert len(volumes._plausible_cache) <= volumes.PLAUSIBLE_CACHE_SIZE
+
+
+def test_plausible_volumes_on_the_workspace_cover_each_slot_and_are_cached(paper, monkeypatch):
+    """``plausible_in_workspace`` is ``in_workspace(cover=True)`` of ``plausible_volumes`` slot by slot (empty
+    slots all False), computed once per belief object and returned as a fresh writable copy."""
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
+    vols = volumes.plausible_volumes(belief)
+    want = np.asarray(volumes.in_workspace(belief.models, jnp.asarray(vols), belief.config.workspace, cover=True))
+    computed = []
+    compute = volumes._plausible_in_workspace
+    monkeypatch.setattr(volumes, "_plausible_in_workspace", lambda b: computed.append(b) or compute(b))
+    got = volumes.plausible_in_workspace(belief)
+    np.testing.assert_array_equal(got, want)
+    assert got.any(axis=(1, 2, 3)).sum() >= 3 and not got.any(axis=(1, 2, 3)).all()
+    got[:] = False
+    again = volumes.plausible_in_workspace(belief)
+    np.testing.assert_array_equal(again, want)
+    assert len(computed) == 1 and again.flags.writeable

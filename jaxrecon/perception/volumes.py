@@ -233,10 +233,9 @@ def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
     return _front_index(np.asarray(surface_evidence(belief.models))[slot], slack=0)
 
 
-#: How many recent results :func:`plausible_volumes` keeps (each (n_max, X, Y, Z) bool, 1 MB by default).
+#: How many recent results :func:`plausible_volumes` and :func:`plausible_in_workspace` keep each (an
+#: (n_max, X, Y, Z) bool array each, 1 MB by default).
 PLAUSIBLE_CACHE_SIZE = 2
-#: (weak reference to the belief, ids of its leaves, read-only result) of the latest calls, most recent last.
-_plausible_cache: list[tuple[weakref.ref, tuple[int, ...], np.ndarray]] = []
 
 
 def _cache_key(belief: Belief) -> tuple[int, ...] | None:
@@ -246,6 +245,38 @@ def _cache_key(belief: Belief) -> tuple[int, ...] | None:
     if not all(isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) for x in leaves):
         return None
     return tuple(map(id, leaves))
+
+
+class _IdentityCache:
+    """The latest results of a function of one belief, matched by identity (see :func:`plausible_volumes`).
+
+    Entries are (weak reference to the belief, ids of its leaves, read-only result), most recent last."""
+
+    def __init__(self):
+        self._entries: list[tuple[weakref.ref, tuple[int, ...], np.ndarray]] = []
+
+    def get(self, belief: Belief, compute) -> np.ndarray:
+        """A fresh writable copy of ``compute(belief)``, from the cache when ``belief`` is a cached object."""
+        key = _cache_key(belief)
+        if key is not None:
+            for ref, ids, value in self._entries:
+                if ref() is belief and ids == key:
+                    return value.copy()
+        value = np.asarray(compute(belief))
+        if key is not None and PLAUSIBLE_CACHE_SIZE > 0:
+            cached = value.copy()
+            cached.flags.writeable = False
+            live = [e for e in self._entries if e[0]() is not None]  # drop the entries of gone beliefs
+            live.append((weakref.ref(belief), key, cached))
+            self._entries[:] = live[-PLAUSIBLE_CACHE_SIZE:]
+        return value
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+_plausible_cache = _IdentityCache()
+_plausible_ws_cache = _IdentityCache()
 
 
 def plausible_volumes(belief: Belief) -> np.ndarray:
@@ -260,19 +291,28 @@ def plausible_volumes(belief: Belief) -> np.ndarray:
     reference to the same object with the same leaves, so a new belief never gets an old result (even at a
     recycled ``id``) and at most :data:`PLAUSIBLE_CACHE_SIZE` results are kept. Every call returns a fresh,
     writable array that the caller may change freely."""
-    key = _cache_key(belief)
-    if key is not None:
-        for ref, ids, vols in _plausible_cache:
-            if ref() is belief and ids == key:
-                return vols.copy()
-    cons = _plausible_volumes(belief)
-    if key is not None and PLAUSIBLE_CACHE_SIZE > 0:
-        cached = cons.copy()
-        cached.flags.writeable = False
-        live = [e for e in _plausible_cache if e[0]() is not None]  # drop the entries of gone beliefs
-        live.append((weakref.ref(belief), key, cached))
-        _plausible_cache[:] = live[-PLAUSIBLE_CACHE_SIZE:]
-    return cons
+    return _plausible_cache.get(belief, _plausible_volumes)
+
+
+def plausible_in_workspace(belief: Belief) -> np.ndarray:
+    """(n_max, Xw, Yw, Zw) bool: :func:`plausible_volumes` resampled onto the workspace so as to cover it
+    (:func:`in_workspace` with ``cover=True``); slots without a volume are all False. Cached by identity as
+    :func:`plausible_volumes` is; every call returns a fresh writable array."""
+    return _plausible_ws_cache.get(belief, _plausible_in_workspace)
+
+
+def _plausible_in_workspace(belief: Belief) -> np.ndarray:
+    """:func:`plausible_in_workspace` computed afresh (only the slots with a volume are resampled: one
+    compilation per count of such slots)."""
+    cons = plausible_volumes(belief)
+    ws = belief.config.workspace
+    out = np.zeros((len(cons),) + ws.shape, bool)
+    used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))
+    if len(used):
+        m = belief.models
+        sub = dataclasses.replace(m, T_world_grid=m.T_world_grid[used])
+        out[used] = np.asarray(in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True))
+    return out
 
 
 def _plausible_volumes(belief: Belief) -> np.ndarray:

@@ -289,8 +289,8 @@ class BeliefCollisionChecker:
                 )
         # Revealed and reconstructed objects: cut to where they can be (volumes.plausible_volumes, the paper's
         # extraction condition); unseen space stays an obstacle as never-observed-free space.
-        cons = jnp.asarray(volumes.plausible_volumes(belief))
-        cons_ws = np.asarray(volumes.in_workspace(belief.models, cons, ws, cover=True))
+        cons = volumes.plausible_volumes(belief)
+        cons_ws = volumes.plausible_in_workspace(belief)
         net = np.asarray(volumes.floor_cleared(belief.net_occluded, self.floor_band_m, ws.voxel_m))
         keep = np.ones(n, bool)
         for s in (ignore_slot, held_slot):
@@ -315,6 +315,7 @@ class BeliefCollisionChecker:
         boxes = self._boxes_np.copy()
         boxes[ignore] = [np.full(3, np.inf), np.full(3, -np.inf)]
         self._held_boxes = jax.device_put(boxes.astype(np.float32))
+        self._held_cap_m = None
         if held_slot is not None:  # at half the workspace voxel: the held check's distance bound is twice as tight
             held_obstacles = (net | others | target) & (True if held_exempt is None else ~held_exempt)
             fine = VoxelGrid(
@@ -323,7 +324,12 @@ class BeliefCollisionChecker:
             up = held_obstacles
             for axis in range(3):
                 up = np.repeat(up, HELD_FIELD_REFINE, axis=axis)
-            self._held_field = distance.build(up, fine, HELD_FIELD_REFINE * pad, cap)
+            # Capped and padded for the held voxels' clearance only (not the robot's): the smallest field with
+            # which neither held test loses a bound (collision_np.held_field_cap_m).
+            held_clear = 0.5 * math.sqrt(3) * belief.models.grid.voxel_m + self.margin_m
+            self._held_cap_m = collision_np.held_field_cap_m(held_clear, fine.voxel_m)
+            held_pad = math.ceil(self._held_cap_m / fine.voxel_m) + 1
+            self._held_field = distance.build(up, fine, held_pad, self._held_cap_m)
         self._cap_m = cap
         self._zone_field = self._full
         if ignore_slot is not None:
@@ -467,7 +473,7 @@ class BeliefCollisionChecker:
                 np.asarray(self._seg_r),
                 self._rigid,
                 self._seg_tcp,
-                self._cap_m,
+                self._held_cap_m,
             )
         return samples, held
 

@@ -98,6 +98,26 @@ class NpField:
         return bool(np.any(near) and np.any(self.lower_bound(pts[near]) - FAST_SLACK_M < clear[near]))
 
 
+#: The held object's voxels are grouped in blocks of this many field voxels per axis (:class:`HeldObject`).
+HELD_BLOCK = 4
+
+
+def held_field_cap_m(clear: float, voxel_m: float, block: int = HELD_BLOCK) -> float:
+    """The cap (metres) from which the held object's field loses no test: the 8-centre bound of ``check``
+    (``D(c) - |p - c|`` with ``|p - c|`` up to the cell diagonal ``sqrt(3) v``) and :class:`HeldObject`'s block
+    test (``D(g) - |c - g| < clear + slack + 2 v sqrt(3)/2 + radius``, a block's radius at most its diagonal
+    ``sqrt(3) block v``) see the same values below it as with an uncapped field. (A capped field's values are
+    still lower bounds: a smaller cap is never unsafe, only coarser.)
+
+    Args:
+      clear: the held voxels' clearance, metres.
+      voxel_m: the field's voxel edge, metres.
+      block: the block edge, voxels.
+    """
+    v = float(voxel_m)
+    return float(clear) + FAST_SLACK_M + v * (3 * _NEAREST_VOXELS + math.sqrt(3) * (block + 1)) + 1e-4
+
+
 class RobotSamples:
     """The robot's capsule samples against two distance fields on one grid, one configuration at a time.
 
@@ -193,7 +213,7 @@ class HeldObject:
         rigid: np.ndarray,
         seg_tcp: np.ndarray,
         cap_m: float,
-        block: int = 4,
+        block: int = HELD_BLOCK,
     ):
         pts = np.asarray(pts_tcp, np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:

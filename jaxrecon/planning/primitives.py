@@ -241,9 +241,12 @@ def tcp_pose(p) -> np.ndarray:
 
 def workspace_cons(belief: Belief, masks=None) -> np.ndarray:
     """(n_max, X, Y, Z) the objects' volumes on the workspace (covering): by default
-    :func:`volumes.plausible_volumes` (conservative volumes, those of revealed and reconstructed objects cut to
-    where the object can be under the paper's extraction condition), or the given (n_max, ...) grid ``masks``."""
-    cons = np.asarray(volumes.plausible_volumes(belief) if masks is None else masks)
+    :func:`volumes.plausible_in_workspace` (conservative volumes, those of revealed and reconstructed objects cut to
+    where the object can be under the paper's extraction condition; cached per belief), or the given
+    (n_max, ...) grid ``masks``."""
+    if masks is None:
+        return volumes.plausible_in_workspace(belief)
+    cons = np.asarray(masks)
     ws = belief.config.workspace
     out = np.zeros((len(cons),) + ws.shape, bool)
     used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))  # only slots with a volume (a compile per count)
