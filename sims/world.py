@@ -177,6 +177,9 @@ class World:
         self._tcp_site = m.site("tcp").id
         self._scratch = mujoco.MjData(m)
         self._renderer: CameraRenderer | None = None
+        #: The last rendered frame, (scene key, depth, seg, rgb or None): :meth:`observe` reuses it while the scene
+        #: is unchanged.
+        self._frame: tuple[bytes, np.ndarray, np.ndarray, np.ndarray | None] | None = None
         self.held: int | None = None
         self._T_tcp_obj: np.ndarray | None = None
         self.audit = Audit()
@@ -219,11 +222,36 @@ class World:
         return self.data.qpos[self._qadr].copy()
 
     def observe(self, rgb: bool = False) -> Observation:
-        """Render depth and segmentation (and RGB when asked) and read the joints."""
+        """Render depth and segmentation (and RGB when asked) and read the joints.
+
+        Rendering is deterministic, so a frame of an unchanged scene (:meth:`_scene_key`: every pose and model
+        property the renderer reads, byte for byte) is the previous frame: it is returned again (fresh copies)
+        instead of being rendered anew; the planner reads the joints through ``observe`` many times between
+        motions."""
         if self._renderer is None:
             self._renderer = CameraRenderer(self.model, CAMERA_NAME, self.camera_spec.width, self.camera_spec.height)
-        depth, seg, image = self._renderer.render(self.data, rgb=rgb)
+            self._frame = None
+        key = self._scene_key()
+        f = self._frame
+        if f is not None and f[0] == key and (f[3] is not None or not rgb):
+            depth, seg, image = f[1].copy(), f[2].copy(), (f[3].copy() if rgb else None)
+        else:
+            depth, seg, image = self._renderer.render(self.data, rgb=rgb)
+            self._frame = (key, depth.copy(), seg.copy(), None if image is None else image.copy())
         return Observation(depth_m=depth, seg=seg, q=self.q, held_object=self.held, camera=self.camera, rgb=image)
+
+    def _scene_key(self) -> bytes:
+        """The bytes of everything a frame depends on: the joints, the world poses of the bodies, geoms, sites,
+        cameras and lights (kinematics as the renderer sees them), and the model's geometry, appearance and
+        camera and light parameters."""
+        d, m = self.data, self.model
+        parts = (
+            d.qpos, d.xpos, d.xmat, d.geom_xpos, d.geom_xmat, d.site_xpos, d.site_xmat, d.cam_xpos, d.cam_xmat,
+            d.light_xpos, d.light_xdir, m.geom_type, m.geom_size, m.geom_rgba, m.geom_group, m.geom_matid,
+            m.geom_dataid, m.site_size, m.site_rgba, m.site_group, m.cam_fovy, m.cam_intrinsic, m.cam_resolution,
+            m.light_pos, m.light_dir, m.mat_rgba, m.vis.map.znear, m.vis.map.zfar, m.stat.extent,
+        )  # fmt: skip
+        return b"".join(np.ascontiguousarray(x).tobytes() for x in parts)
 
     def render_rgb(self, shadows: bool = False) -> np.ndarray:
         """(H, W, 3) uint8 colour image of the camera's view now (one lit pass, no depth or segmentation)."""
@@ -249,6 +277,7 @@ class World:
 
     def close(self) -> None:
         """Free the renderer's GL resources (the world stays usable; it renders anew on demand)."""
+        self._frame = None
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None

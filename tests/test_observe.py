@@ -131,3 +131,53 @@ def test_all_paper_instances_render_and_hidden_objects_are_computed(paper):
         hidden_zero += int(pixels[0] == 0)
     assert len(paper) == 90
     assert hidden_zero == 66
+
+
+def test_an_unchanged_scene_reuses_its_frame_and_any_change_renders_anew(paper):
+    """``observe`` renders a scene once while nothing changes (the second frame comes from the first, equal to a
+    fresh render, as fresh writable copies), and renders anew after the robot or an object moves, a geom changes
+    size, or RGB is first asked for: each frame equals the renderer's own output for the state."""
+    with World(paper.get("5-1-2"), paper.shelf, paper.camera) as w:
+        first = w.observe()
+        calls = []
+        render = w._renderer.render
+        w._renderer.render = lambda data, rgb=False: calls.append(rgb) or render(data, rgb=rgb)
+
+        def fresh():
+            depth, seg, _ = render(w.data)
+            return depth, seg
+
+        again = w.observe()
+        assert calls == []
+        depth, seg = fresh()
+        for obs in (first, again):
+            np.testing.assert_array_equal(obs.depth_m, depth)
+            np.testing.assert_array_equal(obs.seg, seg)
+        assert again.depth_m is not first.depth_m and again.seg.flags.writeable
+        again.depth_m[:] = -1.0
+        again.seg[:] = -7
+        np.testing.assert_array_equal(w.observe().depth_m, depth)  # the caller's copy, not the cached frame
+        assert calls == []
+
+        frames = [depth]
+        q = w.robot.q_home.copy()
+        q[0] += 0.3
+        T = w.truth.object_poses()[0].copy()
+        T[1, 3] += 0.02
+        changes = [
+            lambda: w.truth.set_configuration(q),
+            lambda: w.truth.set_object_pose(0, T),
+            lambda: w.model.geom_size.__setitem__((w._obj_geom[1], 0), w.model.geom_size[w._obj_geom[1], 0] * 0.8),
+        ]
+        for k, change in enumerate(changes):
+            change()
+            obs = w.observe()
+            assert len(calls) == k + 1
+            depth, seg = fresh()
+            np.testing.assert_array_equal(obs.depth_m, depth)
+            np.testing.assert_array_equal(obs.seg, seg)
+            assert not np.array_equal(depth, frames[-1])
+            frames.append(depth)
+        with_rgb = w.observe(rgb=True)
+        assert calls[-1] is True and with_rgb.rgb is not None
+        assert w.observe(rgb=True).rgb is not None and len(calls) == len(changes) + 1
