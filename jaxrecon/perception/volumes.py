@@ -80,21 +80,83 @@ def _sample_one(mask: jax.Array, T_world_grid: jax.Array, grid: VoxelGrid, works
     return inside & mask[idx[..., 0], idx[..., 1], idx[..., 2]]
 
 
-@jax.jit(static_argnames=("workspace", "cover"))
-def in_workspace(models: ObjectModels, masks: jax.Array, workspace: VoxelGrid, cover: bool = True) -> jax.Array:
+#: A grid whose rotation differs from the identity by at most this (Frobenius norm of ``R - I``) is resampled
+#: by exact cube overlap (:func:`_cover_aligned`), its tilt absorbed in a slack; others by dilation.
+ALIGNED_TOL = 1e-2
+#: Slack of the exact cube-overlap test for float rounding, metres.
+COVER_SLACK_M = 1e-5
+
+
+def in_workspace(
+    models: ObjectModels, masks: jax.Array, workspace: VoxelGrid, cover: bool = True, exact: bool = True
+) -> jax.Array:
     """Resample object-grid masks onto the workspace grid.
 
     Args:
       models: the object models (their poses and grid).
       masks: (B, X, Y, Z) bool masks on the object grids (e.g. :func:`conservative`).
       workspace: the workspace grid (static).
-      cover: if True, dilate first so that every workspace voxel whose cube may meet a marked object
-        voxel is marked (for conservative volumes); if False, plain nearest-voxel sampling.
+      cover: if True, mark every workspace voxel whose cube may meet a marked object voxel's cube (for
+        conservative volumes); if False, plain nearest-voxel sampling.
+      exact: (with ``cover``) if False, every grid is dilated as a turned one is (a wider cover, about a
+        voxel more on every side). Obstacles take the exact cover; an object's own space exempted from a check
+        (its never-observed-free surface band) takes the wide one, as it always had.
+
+    Covering is exact for grids (nearly) aligned with the world: a workspace voxel is marked iff its cube,
+    grown by ``COVER_SLACK_M`` plus the most a point of the grid moves under the grid's tilt
+    (``|R - I|_F`` times the grid's farthest corner from its frame's origin), overlaps a marked voxel's cube
+    (:func:`_cover_aligned`). Other grids (turned, or poses that are tracers) are dilated by the worst case of
+    any rotation and sampled at the workspace centres (:func:`_in_workspace`). Either way every point of a
+    marked object voxel lies in a marked workspace voxel.
 
     Returns:
       (B, Xw, Yw, Zw) bool.
     """
-    return _in_workspace(models.grid, models.T_world_grid, jnp.asarray(masks, bool), workspace, bool(cover))
+    masks = jnp.asarray(masks, bool)
+    T = models.T_world_grid
+    if not cover or not exact or isinstance(T, jax.core.Tracer):
+        return _in_workspace(models.grid, T, masks, workspace, bool(cover))
+    Tn = np.asarray(T, np.float64)
+    dev = np.linalg.norm(Tn[:, :3, :3] - np.eye(3), axis=(1, 2))
+    aligned = dev <= ALIGNED_TOL
+    g = models.grid
+    corners = np.asarray(g.origin_m) + np.array(np.meshgrid(*[[0.0, n * g.voxel_m] for n in g.shape])).reshape(3, -1).T
+    slack = COVER_SLACK_M + dev * float(np.linalg.norm(corners, axis=1).max())
+    overlap = _cover_aligned(
+        g, jnp.asarray(Tn[:, :3, 3], jnp.float32), masks, jnp.asarray(slack, jnp.float32), workspace
+    )
+    if aligned.all():
+        return overlap
+    dilated = _in_workspace(g, T, masks, workspace, True)
+    return jnp.where(jnp.asarray(aligned)[:, None, None, None], overlap, dilated)
+
+
+@functools.partial(jax.jit, static_argnames=("grid", "workspace"))
+def _cover_aligned(grid: VoxelGrid, t_world_grid, masks, slack_m, workspace: VoxelGrid) -> jax.Array:
+    """(B, Xw, Yw, Zw) bool: per slot, the workspace voxels whose cube grown by ``slack_m`` (B,) overlaps (closed)
+    a marked cube of the grid placed at ``t_world_grid`` (B, 3) without rotation. Separable: the marked grid
+    voxels overlapping a workspace voxel form a box of grid indices, so one prefix-sum range test per axis."""
+
+    def one(mask, t, e):
+        out = mask
+        for axis in range(3):
+            og = jnp.float32(grid.origin_m[axis]) + t[axis]
+            vg, vw = jnp.float32(grid.voxel_m), jnp.float32(workspace.voxel_m)
+            i = jnp.arange(workspace.shape[axis], dtype=jnp.float32)
+            a = jnp.float32(workspace.origin_m[axis]) + i * vw - e  # the grown workspace cube [a, b]
+            b = a + vw + 2 * e
+            lo = jnp.clip(jnp.ceil((a - og) / vg - 1.0), 0, grid.shape[axis]).astype(jnp.int32)
+            hi = jnp.clip(jnp.floor((b - og) / vg), -1, grid.shape[axis] - 1).astype(jnp.int32)
+            n = out.shape[axis]
+            cum = jnp.cumsum(out.astype(jnp.int32), axis=axis)
+            cum = jnp.concatenate([jnp.zeros_like(jax.lax.slice_in_dim(cum, 0, 1, axis=axis)), cum], axis=axis)
+            count = jnp.take(cum, jnp.clip(hi + 1, 0, n), axis=axis) - jnp.take(cum, jnp.clip(lo, 0, n), axis=axis)
+            shape = [1, 1, 1]
+            shape[axis] = -1
+            out = (count > 0) & (hi >= lo).reshape(shape)
+        return out
+
+    return jax.vmap(one)(masks, t_world_grid, slack_m)
 
 
 @functools.partial(jax.jit, static_argnames=("grid", "workspace", "cover"))
@@ -129,7 +191,7 @@ def direct_occlusion_m3(belief: Belief) -> jax.Array:
 @jax.jit
 def remaining_occluded(belief: Belief) -> jax.Array:
     """(X, Y, Z) bool: never observed free, and not inside a reconstructed object's conservative volume."""
-    known = in_workspace(belief.models, conservative_in_shelf(belief), belief.config.workspace)
+    known = in_workspace(belief.models, conservative_in_shelf(belief), belief.config.workspace, exact=False)
     known = jnp.any(known & belief.status.reconstructed[:, None, None, None], axis=0)
     return belief.net_occluded & ~known
 
@@ -188,6 +250,7 @@ def hideable_occluded_m3(belief: Belief, floor_band_m: float = 0.0, shell_m: flo
     return float(jnp.count_nonzero(hideable_occluded(belief, floor_band_m, shell_m))) * v**3
 
 
+@jax.jit
 def surface_evidence(models: ObjectModels) -> jax.Array:
     """(B, X, Y, Z) bool: observed voxels within one truncation distance of an observed surface (``tsdf < 1``),
     on active slots' grids: the optimistic voxels and the positive band in front of the surface. With a one-voxel
@@ -197,7 +260,7 @@ def surface_evidence(models: ObjectModels) -> jax.Array:
     return active & (models.weight > 0) & (models.tsdf < 1.0)
 
 
-def behind_observed(belief: Belief, slot: int) -> np.ndarray:
+def behind_observed(belief: Belief, slot: int, evidence: np.ndarray | None = None) -> np.ndarray:
     """(X, Y, Z) bool grid mask of where ``slot``'s object can be under the paper's extraction condition.
 
     ASSUMPTION (the paper's appendix: objects are convex and lie in the sweep of their visible surface along
@@ -209,8 +272,13 @@ def behind_observed(belief: Belief, slot: int) -> np.ndarray:
 
     The mask lives in the grid frame, which is world-aligned when the slot is created (grid x is the world's x
     of the first view) and moves rigidly with the object; observations only add evidence. So the mask stays
-    valid after the object is moved or turned."""
-    near = np.asarray(surface_evidence(belief.models))[slot]
+    valid after the object is moved or turned.
+
+    ``evidence``: optional (B, X, Y, Z) bool ``surface_evidence(belief.models)`` already computed (e.g. once for
+    every slot of one belief); computed here if None."""
+    if evidence is None:
+        evidence = np.asarray(surface_evidence(belief.models))
+    near = evidence[slot]
     return np.arange(near.shape[0])[:, None, None] >= _front_index(near, slack=1)[None]
 
 
@@ -276,7 +344,7 @@ class _IdentityCache:
 
 
 _plausible_cache = _IdentityCache()
-_plausible_ws_cache = _IdentityCache()
+_plausible_ws_cache = {True: _IdentityCache(), False: _IdentityCache()}
 
 
 def plausible_volumes(belief: Belief) -> np.ndarray:
@@ -294,14 +362,15 @@ def plausible_volumes(belief: Belief) -> np.ndarray:
     return _plausible_cache.get(belief, _plausible_volumes)
 
 
-def plausible_in_workspace(belief: Belief) -> np.ndarray:
+def plausible_in_workspace(belief: Belief, exact: bool = True) -> np.ndarray:
     """(n_max, Xw, Yw, Zw) bool: :func:`plausible_volumes` resampled onto the workspace so as to cover it
-    (:func:`in_workspace` with ``cover=True``); slots without a volume are all False. Cached by identity as
-    :func:`plausible_volumes` is; every call returns a fresh writable array."""
-    return _plausible_ws_cache.get(belief, _plausible_in_workspace)
+    (:func:`in_workspace` with ``cover=True`` and ``exact``); slots without a volume are all False. Cached by
+    identity as :func:`plausible_volumes` is; every call returns a fresh writable array."""
+    exact = bool(exact)
+    return _plausible_ws_cache[exact].get(belief, lambda b: _plausible_in_workspace(b, exact))
 
 
-def _plausible_in_workspace(belief: Belief) -> np.ndarray:
+def _plausible_in_workspace(belief: Belief, exact: bool = True) -> np.ndarray:
     """:func:`plausible_in_workspace` computed afresh (only the slots with a volume are resampled: one
     compilation per count of such slots)."""
     cons = plausible_volumes(belief)
@@ -311,7 +380,7 @@ def _plausible_in_workspace(belief: Belief) -> np.ndarray:
     if len(used):
         m = belief.models
         sub = dataclasses.replace(m, T_world_grid=m.T_world_grid[used])
-        out[used] = np.asarray(in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True))
+        out[used] = np.asarray(in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True, exact=exact))
     return out
 
 
@@ -319,11 +388,16 @@ def _plausible_volumes(belief: Belief) -> np.ndarray:
     """:func:`plausible_volumes` computed afresh."""
     cons = np.array(conservative_in_shelf(belief))
     codes = np.asarray(order.status_codes(belief.status))
+    evidence = np.asarray(surface_evidence(belief.models))  # once for every slot
     for s in np.flatnonzero(codes >= order.REVEALED):
-        cons[s] &= behind_observed(belief, int(s))
+        cons[s] &= behind_observed(belief, int(s), evidence)
     active = np.asarray(belief.models.label) >= 0
+    claimed = None
     for s in np.flatnonzero(active & (codes < order.REVEALED)):
-        _minus_observed_others(belief, cons, int(s))
+        if claimed is None and cons[s].any():  # once, and only if a partly seen slot has voxels to clear
+            claimed = _claimed(belief.models, evidence)
+        if claimed is not None:
+            _minus_observed_others(belief, cons, int(s), claimed)
     return cons
 
 
@@ -332,22 +406,24 @@ def _plausible_volumes(belief: Belief) -> np.ndarray:
 FRONT_CLAIM_VOXELS = 2
 
 
-def _claimed(models: ObjectModels) -> np.ndarray:
+def _claimed(models: ObjectModels, evidence: np.ndarray | None = None) -> np.ndarray:
     """(B, X, Y, Z) bool: the voxels each slot was observed to fill: its optimistic voxels and, per grid row
     along x, the first surface-evidence voxel (:func:`surface_evidence`) and the :data:`FRONT_CLAIM_VOXELS`
-    behind it. ASSUMPTION: objects are at least 2 cm deep (the benchmark's are at least 3 cm)."""
+    behind it. ASSUMPTION: objects are at least 2 cm deep (the benchmark's are at least 3 cm).
+    ``evidence``: optional (B, X, Y, Z) bool ``surface_evidence(models)`` already computed."""
     opt = np.asarray(optimistic(models))
-    ev = np.asarray(surface_evidence(models))
+    ev = np.asarray(surface_evidence(models)) if evidence is None else evidence
     first = np.where(ev.any(axis=1), np.argmax(ev, axis=1), -10 * ev.shape[1])  # (B, Y, Z)
     x = np.arange(ev.shape[1])[None, :, None, None]
     return opt | ((x >= first[:, None]) & (x <= first[:, None] + FRONT_CLAIM_VOXELS))
 
 
-def _minus_observed_others(belief: Belief, cons: np.ndarray, slot: int) -> None:
+def _minus_observed_others(belief: Belief, cons: np.ndarray, slot: int, claimed: np.ndarray | None = None) -> None:
     """Clear (in place) the voxels of ``cons[slot]`` whose centres fall in voxels another active slot was observed
     to fill (:func:`_claimed`). ASSUMPTION: objects do not overlap, and observed voxels lie within about one voxel
     of their object (:mod:`tsdf`; the benchmark's objects stand at least 1.5 cm apart). A partly seen object's
-    never-observed grid otherwise spans the objects in front of it that hide it."""
+    never-observed grid otherwise spans the objects in front of it that hide it. ``claimed``: optional (B, X, Y, Z)
+    bool ``_claimed(belief.models)`` already computed (it depends on the models only)."""
     m = belief.models
     g = m.grid
     ids = np.argwhere(cons[slot])
@@ -355,7 +431,7 @@ def _minus_observed_others(belief: Belief, cons: np.ndarray, slot: int) -> None:
         return
     T = np.asarray(m.T_world_grid[slot], np.float64)
     pts = (np.asarray(g.origin_m) + (ids + 0.5) * g.voxel_m) @ T[:3, :3].T + T[:3, 3]
-    opt = _claimed(m)
+    opt = _claimed(m) if claimed is None else claimed
     for k in np.flatnonzero(np.asarray(m.label) >= 0):
         if k == slot or not opt[k].any():
             continue

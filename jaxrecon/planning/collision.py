@@ -296,8 +296,9 @@ class BeliefCollisionChecker:
         for s in (ignore_slot, held_slot):
             if s is not None:
                 keep[int(s)] = False
+        own_ws = volumes.plausible_in_workspace(belief, exact=False)  # exempted own space: the wide cover
         if held_slot is not None:
-            net = net & ~cons_ws[int(held_slot)]
+            net = net & ~own_ws[int(held_slot)]
         others = np.any(cons_ws & keep[:, None, None, None], axis=0)
         pad = math.ceil(self._max_clear / ws.voxel_m) + 1
         cap = self._max_clear + 2 * math.sqrt(3) * ws.voxel_m
@@ -333,7 +334,8 @@ class BeliefCollisionChecker:
         self._cap_m = cap
         self._zone_field = self._full
         if ignore_slot is not None:
-            near = np.asarray(distance.build(target, ws, 0, self.touch_m + ws.voxel_m).dist_m) <= self.touch_m
+            near = np.asarray(distance.build(own_ws[int(ignore_slot)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
+            near = near <= self.touch_m
             self._zone_field = distance.build((net & ~near) | others, ws, pad, cap)
         self._held = None
         self._fast = None

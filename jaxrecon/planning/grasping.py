@@ -123,7 +123,9 @@ def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_
     return None if chain is None else chain.q_end
 
 
-def family_chain(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None) -> Chain | None:
+def family_chain(
+    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None, lift_too: bool = False
+) -> Chain | None:
     """A chain end -> touch -> lift -> out whose end configuration at ``T_end`` is free under the checker as
     configured, which is kinematically continuous and whose lift -> out walk keeps the robot clear of the shelf
     and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the lifted pose
@@ -131,20 +133,23 @@ def family_chain(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160
     ``T_end`` (all walks batched); the end nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
     placement, the retreat's end. ``end_walk_free`` ((M, 7) configurations -> (M,) bool), when given, must
     also accept every configuration of the touch -> end walk, the touch included (a filter: the executed line
-    is checked again).
+    is checked again); with ``lift_too`` also every configuration of the touch -> lift walk (a pick: the lift
+    is checked under the approach's checker).
 
     ``n_seeds`` random IK seeds in all, in two batches: :data:`FIRST_SEEDS_FRACTION` of them, then (only if
     that batch gave no family) the rest."""
     first = max(1, int(round(FIRST_SEEDS_FRACTION * n_seeds)))
     for n in (first, n_seeds - first):
         if n > 0:
-            chain = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free)
+            chain = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free, lift_too)
             if chain is not None:
                 return chain
     return None
 
 
-def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free) -> Chain | None:
+def _family_batch(
+    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free, lift_too: bool = False
+) -> Chain | None:
     """:func:`family_chain` from one batch of ``n_seeds`` random seeds."""
     kin = ctx.kin
     seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
@@ -168,6 +173,8 @@ def _family_batch(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end
         if end_walk_free is not None and free.any():
             idx = np.flatnonzero(free)
             with_touch = np.concatenate([touch[idx, -1:], walks[idx]], axis=1)
+            if lift_too:  # the lift's walk (lift -> touch) and the lifted configuration
+                with_touch = np.concatenate([with_touch, touch[idx], q_lift[idx, None]], axis=1)
             good = np.asarray(end_walk_free(with_touch.reshape(-1, kin.dof))).reshape(len(idx), -1).all(axis=1)
             free[idx[~good]] = False
     if not free.any():
@@ -218,7 +225,9 @@ def pick(
 
     approach_free = touch_filter(ctx, b, i, b)  # the approach's checker: the target exempt for the cup zone only
     ctx.checker.update(b)
-    chain = family_chain(ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free)
+    chain = family_chain(
+        ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free, lift_too=True
+    )
     if chain is None:
         return None, f"no free pre-grasp of object {i} from which the extraction is reachable"
     path, why = ctx.plan(chain.q_end, "to pre-grasp")

@@ -239,13 +239,14 @@ def tcp_pose(p) -> np.ndarray:
     return T
 
 
-def workspace_cons(belief: Belief, masks=None) -> np.ndarray:
+def workspace_cons(belief: Belief, masks=None, exact: bool = True) -> np.ndarray:
     """(n_max, X, Y, Z) the objects' volumes on the workspace (covering): by default
     :func:`volumes.plausible_in_workspace` (conservative volumes, those of revealed and reconstructed objects cut to
     where the object can be under the paper's extraction condition; cached per belief), or the given
-    (n_max, ...) grid ``masks``."""
+    (n_max, ...) grid ``masks``. ``exact``: as in :func:`volumes.in_workspace` (obstacles exact; an object's own
+    space exempted from a check wide, ``exact=False``)."""
     if masks is None:
-        return volumes.plausible_in_workspace(belief)
+        return volumes.plausible_in_workspace(belief, exact)
     cons = np.asarray(masks)
     ws = belief.config.workspace
     out = np.zeros((len(cons),) + ws.shape, bool)
@@ -253,7 +254,7 @@ def workspace_cons(belief: Belief, masks=None) -> np.ndarray:
     if len(used):
         m = belief.models
         sub = dataclasses.replace(m, T_world_grid=m.T_world_grid[used])
-        out[used] = np.asarray(volumes.in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True))
+        out[used] = np.asarray(volumes.in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True, exact=exact))
     return out
 
 
@@ -317,7 +318,7 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     vols = volumes.plausible_volumes(belief)
     if not vols[slot].any():
         return [], 0, f"object {slot} has no volume"
-    rest_ws = workspace_cons(belief)[slot]
+    rest_ws = workspace_cons(belief, exact=False)[slot]
     ws = belief.config.workspace
     net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
     front = volumes.observed_front_index(belief, slot)
@@ -453,7 +454,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
     if hit:
         return f"the voxels swept by the lift of object {slot} meet objects {hit}"
-    net = np.asarray(belief.net_occluded) & ~workspace_cons(belief)[slot]
+    net = np.asarray(belief.net_occluded) & ~workspace_cons(belief, exact=False)[slot]
     hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
     if hidden.any():
         return f"{int(hidden.sum())} of {len(pts)} voxels swept by the lift meet never-observed-free space"
@@ -481,7 +482,7 @@ def _near_others_or_hidden(belief: Belief, slot: int, pts: np.ndarray, net_occlu
     never-observed-free space (``net_occluded``) outside ``slot``'s own volume."""
     cons_ws = workspace_cons(belief)
     others = np.delete(cons_ws, slot, axis=0).any(axis=0)
-    hidden = np.asarray(net_occluded) & ~cons_ws[slot]
+    hidden = np.asarray(net_occluded) & ~workspace_cons(belief, exact=False)[slot]
     return int(np.count_nonzero(_ws_lookup(belief, dilate_mask(others | hidden, 1), pts)))
 
 
