@@ -177,3 +177,63 @@ def test_robot_samples_match_the_exact_bound_per_field():
     got, want = np.array(got), np.array(want)
     assert want.sum() > 50 and (~want).sum() > 50
     np.testing.assert_array_equal(got, want)
+
+
+def test_exact_cubes_match_a_brute_force_distance():
+    rng = np.random.default_rng(5)
+    origin, v = np.array([0.0, -0.1, 0.0]), 0.01
+    mask = rng.random((20, 20, 12)) < 0.01
+    exact = collision_np.ExactCubes(mask, origin, v)
+    lo = origin + np.argwhere(mask) * v
+    pts = rng.uniform(origin - 0.05, origin + np.array(mask.shape) * v + 0.05, (3000, 3))
+    clear = rng.uniform(0.002, 0.06, 3000)
+    gap = np.maximum(np.maximum(lo[None] - pts[:, None], pts[:, None] - (lo[None] + v)), 0.0)
+    want = np.sqrt((gap**2).sum(-1)).min(1) < clear
+    got = exact.hits(pts, clear)
+    assert want.sum() > 300 and (~want).sum() > 300
+    np.testing.assert_array_equal(got, want)
+    assert exact.any_closer(pts[want][:3], clear[want][:3]) and not exact.any_closer(pts[~want], clear[~want])
+
+
+def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
+    """``check``'s belief part is exact: a configuration collides iff one of its capsule samples lies closer than
+    its clearance to an obstacle cube (brute force over the obstacle voxels), where the field bound alone would
+    also refuse configurations near the obstacles; the fast path still never calls free what check refuses."""
+    import mujoco
+
+    rng = np.random.default_rng(6)
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
+        kin = RobotKinematics(world.robot)
+        T = np.tile(np.eye(4), (400, 1, 1))
+        T[:, :3, :3] = R_INTO_SHELF
+        T[:, :3, 3] = rng.uniform([-0.05, -0.3, 0.02], [0.25, 0.3, 0.25], (400, 3))
+        ik = kin.ik(T, q_seed=world.robot.q_home, restarts=2)
+        qs = ik.q[ik.ok]
+        checker = BeliefCollisionChecker(world.robot, world.shelf)
+        checker.update(belief)
+        rep = checker.check(qs)
+        ws = belief.config.workspace
+        lo = np.asarray(ws.origin_m) + np.argwhere(checker._full_mask) * ws.voxel_m
+        m, d = checker.model, checker.data
+        want, bound_hit = [], []
+        for q in qs:
+            checker._pose(q)
+            mujoco.mj_kinematics(m, d)
+            hit = bhit = False
+            for z, geom, clear in checker._np_samples:
+                gpos = d.geom_xpos[checker._geoms][geom]
+                pts = gpos + d.geom_xmat[checker._geoms][geom][:, 2::3] * np.asarray(z, np.float64)[:, None]
+                near = np.all(np.abs(pts[:, None] - (lo[None] + ws.voxel_m / 2)) < 0.12, axis=-1)
+                gap = np.maximum(np.maximum(lo[None] - pts[:, None], pts[:, None] - (lo[None] + ws.voxel_m)), 0.0)
+                dist = np.where(near, np.sqrt((gap**2).sum(-1)), np.inf).min(1)
+                hit |= bool(np.any(dist < clear))
+                bhit |= bool(np.any(np.asarray(distance.lower_bound(checker._full, pts.astype(np.float32))) < clear))
+            want.append(hit)
+            bound_hit.append(bhit)
+        want, bound_hit = np.array(want), np.array(bound_hit)
+        part = rep.belief & ~rep.shelf_or_self
+        np.testing.assert_array_equal(part, want & ~rep.shelf_or_self)
+        assert want.sum() > 20 and (bound_hit & ~want).sum() >= 3  # exactness frees configurations near obstacles
+        fast = np.array([checker.is_free_fast(q) for q in qs])
+        assert not np.any(fast & ~rep.free)

@@ -11,10 +11,12 @@ A configuration is in collision if any of these holds (each part reported separa
   condition) resampled onto the workspace so as to cover it (``volumes.in_workspace(cover=True)``). Voxels
   are cubes. Every
   capsule (cylinders as the capsule of equal radius and length, which encloses them) is sampled along
-  its axis at spacing ``s <= SAMPLE_SPACING_M``; a sample is in collision if a lower bound of its
-  distance to the obstacle cubes (:mod:`distance`) is below ``radius + margin_m + s / 2``, so the whole
-  capsule, not only its samples, keeps the margin. Space outside the workspace grid (outside the shelf
-  interior) holds no belief obstacle; the shelf itself is the first part.
+  its axis at spacing ``s <= SAMPLE_SPACING_M``; a sample is in collision if its distance to the obstacle
+  cubes is below ``radius + margin_m + s / 2``, so the whole capsule, not only its samples, keeps the margin.
+  The kernel bounds that distance from below (:mod:`distance`); the configurations it finds colliding are
+  decided again by the exact distance of the samples it flags (float64, :class:`collision_np.ExactCubes`).
+  Space outside the workspace grid (outside the shelf interior) holds no belief obstacle; the shelf itself is
+  the first part.
 * ``held``: with ``held_slot`` set, that object's conservative voxels (``volumes.conservative_in_shelf``,
   carried rigidly by the tcp: ``T_world_tcp(q) @ T_tcp_grid``) as cubes come closer than ``margin_m`` to a shelf box,
   to the belief's obstacles, or to a robot capsule other than the exempt cup zone.
@@ -245,6 +247,7 @@ class BeliefCollisionChecker:
         ends = self.data.geom_xpos[self._geoms] + self.data.geom_xmat[self._geoms, 2::3] * seg_z[:, :, None]
         self._seg_tcp = (ends - t) @ R
         self._full = self._zone_field = None
+        self._np_fields_cache = None
         self._belief_kernel, self._held_kernel = _kernels(compiler_options)
         self._held = None
         self._fast = None  # the numpy fast path (built on first use after each update)
@@ -303,7 +306,8 @@ class BeliefCollisionChecker:
         pad = math.ceil(self._max_clear / ws.voxel_m) + 1
         cap = self._max_clear + 2 * math.sqrt(3) * ws.voxel_m
         target = cons_ws[int(ignore_slot)] if ignore_slot is not None else np.zeros_like(net)
-        self._full = distance.build(net | others | target, ws, pad, cap)
+        self._full_mask = net | others | target
+        self._full = distance.build(self._full_mask, ws, pad, cap)
         self._held_field = None
         ignore = sorted({int(k) for k in held_ignore_boxes})
         if ignore and held_slot is None:
@@ -332,13 +336,19 @@ class BeliefCollisionChecker:
             held_pad = math.ceil(self._held_cap_m / fine.voxel_m) + 1
             self._held_field = distance.build(up, fine, held_pad, self._held_cap_m)
         self._cap_m = cap
-        self._zone_field = self._full
+        self._zone_field, self._zone_mask = self._full, self._full_mask
         if ignore_slot is not None:
             near = np.asarray(distance.build(own_ws[int(ignore_slot)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
             near = near <= self.touch_m
-            self._zone_field = distance.build((net & ~near) | others, ws, pad, cap)
+            self._zone_mask = (net & ~near) | others
+            self._zone_field = distance.build(self._zone_mask, ws, pad, cap)
+        self._exact = (
+            collision_np.ExactCubes(self._full_mask, ws.origin_m, ws.voxel_m),
+            collision_np.ExactCubes(self._zone_mask, ws.origin_m, ws.voxel_m),
+        )
         self._held = None
         self._fast = None
+        self._np_fields_cache = None
         if held_slot is not None:
             T = np.asarray(T_tcp_grid, np.float64)
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -421,8 +431,32 @@ class BeliefCollisionChecker:
                 for pts, valid in chunks:
                     args = (pts, valid, T, gpos_j, gaxis_j, self._seg_z, self._seg_r_j, clear)
                     held_hit[i : i + n] |= np.asarray(self._held_kernel(self._held_field, self._held_boxes, *args))[:n]
+        for i in np.flatnonzero(belief_hit & ~shelf_self):  # the kernel's bound is below: decide exactly
+            belief_hit[i] = self._exact_belief_hit(gpos[i], gaxis[i])
         free = ~(shelf_self | belief_hit | held_hit)
         return CollisionReport(free=free, shelf_or_self=shelf_self, belief=belief_hit, held=held_hit)
+
+    def _exact_belief_hit(self, gpos: np.ndarray, gaxis: np.ndarray) -> bool:
+        """Whether a sample of one configuration (its robot geoms' centres and axes, (G, 3) each) is closer than
+        its clearance to the obstacle cubes: the samples whose float64 field bound is below the clearance,
+        decided by their exact distance (most violating first)."""
+        for k, (z, geom, clear) in enumerate(self._np_samples):
+            field = self._np_fields()[k]
+            pts = gpos[geom] + gaxis[geom] * np.asarray(z, np.float64)[:, None]
+            clear = np.asarray(clear, np.float64)
+            bound = field.lower_bound(pts)
+            low = bound < clear
+            if low.any() and self._exact[k].any_closer(pts[low], clear[low], np.argsort(bound[low] - clear[low])):
+                return True
+        return False
+
+    def _np_fields(self) -> tuple[collision_np.NpField, collision_np.NpField]:
+        """The two robot fields in float64 numpy (built once per update)."""
+        if self._np_fields_cache is None:
+            full = collision_np.NpField.of(self._full)
+            zone = full if self._zone_field is self._full else collision_np.NpField.of(self._zone_field)
+            self._np_fields_cache = (full, zone)
+        return self._np_fields_cache
 
     def is_free(self, q) -> bool:
         """Whether one (dof,) configuration is free."""
@@ -460,9 +494,9 @@ class BeliefCollisionChecker:
         return not held.hits(T, seg_a, seg_b)
 
     def _build_fast(self) -> tuple[collision_np.RobotSamples, collision_np.HeldObject | None]:
-        full = collision_np.NpField.of(self._full)
-        zone = full if self._zone_field is self._full else collision_np.NpField.of(self._zone_field)
-        samples = collision_np.RobotSamples((full, zone), self._geoms, self.model.ngeom, self._np_samples)
+        samples = collision_np.RobotSamples(
+            self._np_fields(), self._geoms, self.model.ngeom, self._np_samples, exact=self._exact
+        )
         held = None
         if self._held is not None:
             pts, _, clear, _ = self._held

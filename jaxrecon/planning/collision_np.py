@@ -5,13 +5,15 @@ more conservative by ``FAST_SLACK_M`` (10 um, far above float32's rounding at sh
 calls free what ``check`` calls colliding. Metres throughout; voxel indices are continuous centre indices as
 in :func:`distance.lower_bound`.
 
-Each distance-field test runs in up to three stages, each a lower bound of the next:
+Each distance-field test runs in up to four stages, each a lower bound of the next:
 
 1. For every sample the nearest voxel centre ``c`` (within half a voxel per axis of the sample when the
    sample is inside the grid): ``D(c) >= clear + FAST_SLACK_M + v (sqrt(3) / 2 + 1e-3)`` proves
    ``lower_bound >= clear + FAST_SLACK_M`` (``check`` takes the best of 8 centres, ``c`` among them).
 2. For the samples stage 1 leaves: the exact nearest-centre bound ``D(c) - v |u - c|``.
 3. For those stage 2 leaves: the exact 8-centre bound of :func:`distance.lower_bound` (float64).
+4. For those stage 3 leaves (robot samples): the exact distance to the marked cubes (:class:`ExactCubes`), as
+   ``check`` refines the kernel's bound.
 
 The held object's voxels against the shelf boxes and the robot's segments are first tested as one
 bounding sphere (distances to boxes and segments are 1-Lipschitz), then voxel by voxel.
@@ -91,11 +93,67 @@ class NpField:
         best = np.max((self.flat[L.astype(np.int64)] - v * np.sqrt(S)).reshape(len(pts), 8), axis=1)
         return np.where(inside, best, np.inf)
 
-    def any_closer(self, pts: np.ndarray, clear: np.ndarray) -> bool:
-        """Whether any point (N, 3) may have ``lower_bound < clear`` (N,) in ``check``: stages 2 and 3 (with the
-        slack) of the module docs."""
+    def any_closer(self, pts: np.ndarray, clear: np.ndarray, exact: ExactCubes | None = None) -> bool:
+        """Whether any point (N, 3) may be closer than ``clear`` (N,) in ``check``: stages 2 and 3 (with the
+        slack) of the module docs, then (with ``exact``, the field's own cubes) stage 4 for the points left."""
         near = self.lower_bound(pts, nearest=True) - FAST_SLACK_M < clear
-        return bool(np.any(near) and np.any(self.lower_bound(pts[near]) - FAST_SLACK_M < clear[near]))
+        if not np.any(near):
+            return False
+        bound = self.lower_bound(pts[near])
+        unsure = bound - FAST_SLACK_M < clear[near]
+        if exact is None or not unsure.any():
+            return bool(unsure.any())
+        p, c = pts[near][unsure], clear[near][unsure]
+        return exact.any_closer(p, c + FAST_SLACK_M, order=np.argsort(bound[unsure] - c))
+
+
+class ExactCubes:
+    """Exact distance tests from points to the union of the voxel cubes marked in a bool mask (stage 4 of the
+    module docs): the set a :class:`distance.DistanceField` bounds from below, so a point this calls farther than
+    a clearance is truly that far from every marked cube (float64; the cubes are closed).
+
+    Args:
+      mask: (X, Y, Z) bool, the marked voxels of the grid (unpadded).
+      origin: (3,) the grid's low corner, metres; ``voxel_m``: its voxel edge, metres.
+    """
+
+    def __init__(self, mask: np.ndarray, origin, voxel_m: float):
+        self.mask = np.asarray(mask, bool)
+        if self.mask.ndim != 3:
+            raise ShapeError(f"mask: expected an (X, Y, Z) bool array, got shape {self.mask.shape}")
+        self.origin = np.asarray(origin, np.float64).reshape(3)
+        self.voxel_m = float(voxel_m)
+        self._hi = np.asarray(self.mask.shape) - 1
+
+    def closer(self, p: np.ndarray, clear: float) -> bool:
+        """Whether a marked cube lies at a distance below ``clear`` (metres) from the point ``p`` (3,) metres."""
+        v = self.voxel_m
+        lo = np.maximum(np.floor((p - clear - self.origin) / v).astype(np.int64), 0)
+        hi = np.minimum(np.floor((p + clear - self.origin) / v).astype(np.int64), self._hi)
+        if np.any(hi < lo):
+            return False
+        sub = self.mask[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1]
+        if not sub.any():
+            return False
+        g2 = []
+        for a in range(3):  # per-axis gap from p to each cube, squared (the distance to a box is separable)
+            c = self.origin[a] + (np.arange(lo[a], hi[a] + 1) + 0.5) * v
+            g = np.maximum(np.abs(p[a] - c) - 0.5 * v, 0.0)
+            g2.append(g * g)
+        d2 = g2[0][:, None, None] + g2[1][None, :, None] + g2[2][None, None, :]
+        return bool(np.any(sub & (d2 < clear * clear)))
+
+    def any_closer(self, pts: np.ndarray, clear: np.ndarray, order=None) -> bool:
+        """Whether any point (N, 3) lies closer than its ``clear`` (N,) to a marked cube (tested in ``order``,
+        default as given; the first hit ends the test)."""
+        for k in range(len(pts)) if order is None else order:
+            if self.closer(pts[k], float(clear[k])):
+                return True
+        return False
+
+    def hits(self, pts: np.ndarray, clear: np.ndarray) -> np.ndarray:
+        """(N,) bool: each point (N, 3) lies closer than its ``clear`` (N,) to a marked cube."""
+        return np.array([self.closer(pts[k], float(clear[k])) for k in range(len(pts))], bool)
 
 
 #: The held object's voxels are grouped in blocks of this many field voxels per axis (:class:`HeldObject`).
@@ -126,10 +184,13 @@ class RobotSamples:
       geom_ids: (G,) MuJoCo ids of the robot geoms; ``ngeom``: the model's geom count.
       samples: for the samples outside and inside the cup zone, (z (S,) offset along the geom's local z
         axis in metres, geom (S,) index into ``geom_ids``, clear (S,) the clearance in metres).
+      exact: optional (full, zone) :class:`ExactCubes` of the two fields' cubes: stage 4 for the samples that
+        stage 3 leaves (as ``check`` does).
     """
 
-    def __init__(self, fields: tuple[NpField, NpField], geom_ids: np.ndarray, ngeom: int, samples):
+    def __init__(self, fields: tuple[NpField, NpField], geom_ids: np.ndarray, ngeom: int, samples, exact=None):
         full, zone = fields
+        self.exact = (None, None) if exact is None else tuple(exact)
         if full.origin.tolist() != zone.origin.tolist() or full.shape.tolist() != zone.shape.tolist():
             raise ShapeError("fields: the full and cup-zone fields must share one grid")
         self.fields = fields
@@ -164,7 +225,7 @@ class RobotSamples:
         v = self.fields[0].voxel_m
         for k, field in enumerate(self.fields):
             sel = unsure & (self.which == k)
-            if sel.any() and field.any_closer(w[sel] * v + field.origin, self.clear[sel]):
+            if sel.any() and field.any_closer(w[sel] * v + field.origin, self.clear[sel], self.exact[k]):
                 return True
         return False
 
