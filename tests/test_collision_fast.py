@@ -221,14 +221,16 @@ def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
             checker._pose(q)
             mujoco.mj_kinematics(m, d)
             hit = bhit = False
-            for z, geom, clear in checker._np_samples:
-                gpos = d.geom_xpos[checker._geoms][geom]
-                pts = gpos + d.geom_xmat[checker._geoms][geom][:, 2::3] * np.asarray(z, np.float64)[:, None]
+            T_tcp = np.eye(4)
+            T_tcp[:3, :3], T_tcp[:3, 3] = d.site_xmat[checker._tcp].reshape(3, 3), d.site_xpos[checker._tcp]
+            gpos, gaxis = d.geom_xpos[checker._geoms], d.geom_xmat[checker._geoms][:, 2::3]
+            for k, (pts, clear) in enumerate(checker.sample_points(gpos, gaxis, T_tcp)):
                 near = np.all(np.abs(pts[:, None] - (lo[None] + ws.voxel_m / 2)) < 0.12, axis=-1)
                 gap = np.maximum(np.maximum(lo[None] - pts[:, None], pts[:, None] - (lo[None] + ws.voxel_m)), 0.0)
                 dist = np.where(near, np.sqrt((gap**2).sum(-1)), np.inf).min(1)
                 hit |= bool(np.any(dist < clear))
-                bhit |= bool(np.any(np.asarray(distance.lower_bound(checker._full, pts.astype(np.float32))) < clear))
+                field = checker._full if k == 0 else checker._zone_field
+                bhit |= bool(np.any(np.asarray(distance.lower_bound(field, pts.astype(np.float32))) < clear))
             want.append(hit)
             bound_hit.append(bhit)
         want, bound_hit = np.array(want), np.array(bound_hit)
@@ -237,3 +239,21 @@ def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
         assert want.sum() > 20 and (bound_hit & ~want).sum() >= 3  # exactness frees configurations near obstacles
         fast = np.array([checker.is_free_fast(q) for q in qs])
         assert not np.any(fast & ~rep.free)
+
+
+def test_the_cups_balls_cover_its_cylinder_and_barely_pass_its_face():
+    """The cup is checked as balls covering its cylinder: every point of the cylinder lies in a ball, and the balls
+    reach less than a third of the cup's radius beyond its faces and a sixth beyond its side (a capsule reached a
+    whole radius beyond the face)."""
+    from jaxrecon.planning.collision import cylinder_cover
+
+    R, h = 0.0125, 0.007
+    pts, r = cylinder_cover(R, h)
+    rng = np.random.default_rng(7)
+    n = 100_000
+    rad, th = R * np.sqrt(rng.random(n)), rng.random(n) * 2 * np.pi
+    q = np.stack([rad * np.cos(th), rad * np.sin(th), rng.uniform(-h, h, n)], 1)
+    rim = np.stack([R * np.cos(th[:5000]), R * np.sin(th[:5000]), np.full(5000, h)], 1)  # the face's edge
+    for chunk in np.array_split(np.vstack([q, rim]), 20):
+        assert np.sqrt(((chunk[:, None] - pts[None]) ** 2).sum(-1)).min(1).max() <= r
+    assert pts[:, 2].max() + r - h < R / 3 and np.hypot(pts[:, 0], pts[:, 1]).max() + r - R < R / 6

@@ -106,14 +106,19 @@ def _segment_distance(p, a, b):
 COMPILER_OPTIONS = None
 
 
-def _belief_hits(full, zone, gpos, gaxis, samples):
+def _belief_hits(full, zone, gpos, gaxis, samples, T_tcp, cup):
     """(B,) any sample closer than its clearance. gpos, gaxis (B, G, 3); samples: (z, geom, clear) for the
-    samples outside and inside the cup zone, each (S,)."""
+    samples outside and inside the cup zone, each (S,); T_tcp (B, 4, 4); cup: (points (C, 3) in the tcp frame,
+    clear (C,)), checked with the zone."""
     hit = jnp.zeros(gpos.shape[0], bool)
     for field, (z, geom, clear) in zip((full, zone), samples):
         pts = gpos[:, geom] + gaxis[:, geom] * z[None, :, None]
         hit = hit | jnp.any(distance.lower_bound(field, pts) < clear[None], axis=1)
-    return hit
+    cup_tcp, cup_clear = cup
+    p = [
+        T_tcp[:, k, 3][:, None] + sum(T_tcp[:, k, j][:, None] * cup_tcp[None, :, j] for j in range(3)) for k in range(3)
+    ]
+    return hit | jnp.any(distance.lower_bound(zone, jnp.stack(p, -1)) < cup_clear[None], axis=1)
 
 
 def _held_hits(full, boxes, pts_tcp, valid, T_tcp, gpos, gaxis, seg_z, seg_r, clear):
@@ -206,6 +211,10 @@ class BeliefCollisionChecker:
         tcp_local = m.site_pos[self._tcp]  # the site and tool geoms share the tool body
         for k, g in enumerate(self._geoms):
             r, h = float(m.geom_size[g, 0]), float(m.geom_size[g, 1])
+            self._seg_r.append(r if g != cup else -np.inf)  # the cup never meets the held object
+            self._seg_h.append(h)
+            if g == cup:  # sampled as a cylinder in the tcp frame below, not as a capsule
+                continue
             n = max(2, math.ceil(2 * h / SAMPLE_SPACING_M) + 1)
             s = 2 * h / (n - 1)
             zs = np.linspace(-h, h, n)
@@ -214,10 +223,23 @@ class BeliefCollisionChecker:
             clear += [r + self.margin_m + s / 2] * n
             axis_pos = m.geom_pos[g] + np.outer(zs, _quat_axis(m.geom_quat[g]))
             near = np.linalg.norm(axis_pos - tcp_local, axis=1) <= self.cup_zone_m
-            zone += list((g == cup) | ((g == shaft) & near))
-            self._seg_r.append(r if g != cup else -np.inf)  # the cup never meets the held object
-            self._seg_h.append(h)
+            zone += list((g == shaft) & near)
         zone = np.asarray(zone)
+        # The cup, a cylinder whose end face is the tcp: balls covering it (not its capsule, whose end cap would
+        # reach its radius beyond the face), in the tcp frame, checked with the cup zone.
+        R_tcp = np.empty(9)
+        mujoco.mju_quat2Mat(R_tcp, m.site_quat[self._tcp])
+        R_tcp = R_tcp.reshape(3, 3)
+        R_cup = np.empty(9)
+        mujoco.mju_quat2Mat(R_cup, m.geom_quat[cup])
+        local, ball_r = cylinder_cover(float(m.geom_size[cup, 0]), float(m.geom_size[cup, 1]))
+        in_body = local @ R_cup.reshape(3, 3).T + m.geom_pos[cup]
+        if m.geom_bodyid[cup] != m.site_bodyid[self._tcp]:
+            raise ValueError(f"{CUP_GEOM} and {TCP_SITE} must be in one body")
+        cup_pts = (in_body - tcp_local) @ R_tcp
+        cup_clear = np.full(len(cup_pts), ball_r + self.margin_m)
+        self._cup = (jax.device_put(cup_pts.astype(np.float32)), jax.device_put(cup_clear.astype(np.float32)))
+        self._np_cup = (cup_pts, cup_clear)
         self._samples = tuple(
             (
                 jax.device_put(np.asarray(z, np.float32)[sel]),
@@ -423,27 +445,40 @@ class BeliefCollisionChecker:
             n = min(MAX_BATCH, B - i)
             P = _bucket(n)
             gpos_j, gaxis_j = _f32(gpos[i : i + n], P), _f32(gaxis[i : i + n], P)
-            hits = self._belief_kernel(self._full, self._zone_field, gpos_j, gaxis_j, self._samples)
+            T = _f32(T_tcp[i : i + n], P)
+            hits = self._belief_kernel(self._full, self._zone_field, gpos_j, gaxis_j, self._samples, T, self._cup)
             belief_hit[i : i + n] = np.asarray(hits)[:n]
             if self._held is not None:
                 _, chunks, _, clear = self._held
-                T = _f32(T_tcp[i : i + n], P)
                 for pts, valid in chunks:
                     args = (pts, valid, T, gpos_j, gaxis_j, self._seg_z, self._seg_r_j, clear)
                     held_hit[i : i + n] |= np.asarray(self._held_kernel(self._held_field, self._held_boxes, *args))[:n]
         for i in np.flatnonzero(belief_hit & ~shelf_self):  # the kernel's bound is below: decide exactly
-            belief_hit[i] = self._exact_belief_hit(gpos[i], gaxis[i])
+            belief_hit[i] = self._exact_belief_hit(gpos[i], gaxis[i], T_tcp[i])
         free = ~(shelf_self | belief_hit | held_hit)
         return CollisionReport(free=free, shelf_or_self=shelf_self, belief=belief_hit, held=held_hit)
 
-    def _exact_belief_hit(self, gpos: np.ndarray, gaxis: np.ndarray) -> bool:
-        """Whether a sample of one configuration (its robot geoms' centres and axes, (G, 3) each) is closer than
-        its clearance to the obstacle cubes: the samples whose float64 field bound is below the clearance,
-        decided by their exact distance (most violating first)."""
+    def sample_points(self, gpos: np.ndarray, gaxis: np.ndarray, T_tcp: np.ndarray):
+        """The robot's samples of one configuration: for the samples outside and inside the cup zone, (points
+        (S, 3) world metres, clearances (S,) metres), from its robot geoms' centres and axes ((G, 3) each) and
+        its tcp pose (4, 4)."""
+        out = []
         for k, (z, geom, clear) in enumerate(self._np_samples):
-            field = self._np_fields()[k]
             pts = gpos[geom] + gaxis[geom] * np.asarray(z, np.float64)[:, None]
             clear = np.asarray(clear, np.float64)
+            if k == 1:  # the cup's balls are in the zone
+                cup_pts, cup_clear = self._np_cup
+                pts = np.vstack([pts, cup_pts @ T_tcp[:3, :3].T + T_tcp[:3, 3]])
+                clear = np.concatenate([clear, cup_clear])
+            out.append((pts, clear))
+        return out
+
+    def _exact_belief_hit(self, gpos: np.ndarray, gaxis: np.ndarray, T_tcp: np.ndarray) -> bool:
+        """Whether a sample of one configuration (its robot geoms' centres and axes, (G, 3) each, and tcp pose) is
+        closer than its clearance to the obstacle cubes: the samples whose float64 field bound is below the
+        clearance, decided by their exact distance (most violating first)."""
+        for k, (pts, clear) in enumerate(self.sample_points(gpos, gaxis, T_tcp)):
+            field = self._np_fields()[k]
             bound = field.lower_bound(pts)
             low = bound < clear
             if low.any() and self._exact[k].any_closer(pts[low], clear[low], np.argsort(bound[low] - clear[low])):
@@ -482,20 +517,25 @@ class BeliefCollisionChecker:
             self._fast = self._build_fast()
         samples, held = self._fast
         d = self.data
-        if samples.hits(d.geom_xpos, d.geom_xmat):
-            return False
-        if held is None:
-            return True
         T = np.eye(4)
         T[:3, :3] = d.site_xmat[self._tcp].reshape(3, 3)
         T[:3, 3] = d.site_xpos[self._tcp]
+        if samples.hits(d.geom_xpos, d.geom_xmat, T):
+            return False
+        if held is None:
+            return True
         gpos, gaxis = d.geom_xpos[self._geoms], d.geom_xmat[self._geoms, 2::3]
         seg_a, seg_b = gpos + gaxis * self._seg_z_np[0, :, None], gpos + gaxis * self._seg_z_np[1, :, None]
         return not held.hits(T, seg_a, seg_b)
 
     def _build_fast(self) -> tuple[collision_np.RobotSamples, collision_np.HeldObject | None]:
         samples = collision_np.RobotSamples(
-            self._np_fields(), self._geoms, self.model.ngeom, self._np_samples, exact=self._exact
+            self._np_fields(),
+            self._geoms,
+            self.model.ngeom,
+            self._np_samples,
+            exact=self._exact,
+            tcp_points=self._np_cup,
         )
         held = None
         if self._held is not None:
@@ -512,6 +552,42 @@ class BeliefCollisionChecker:
                 self._held_cap_m,
             )
         return samples, held
+
+
+#: The cup's covering balls: radius of each relative to the cup's (disc cover) and axial layers at most that apart.
+CUP_RINGS = ((0.0, 1), (0.4, 6), (0.84, 12))
+
+
+def cylinder_cover(radius_m: float, half_length_m: float) -> tuple[np.ndarray, float]:
+    """Balls covering a cylinder (axis z, centred at the origin): ((S, 3) centres, metres; their radius, metres).
+
+    The disc is covered by discs at the ring radii :data:`CUP_RINGS` (fractions of ``radius_m``, with the given
+    counts); their covering radius ``a`` is measured on a polar grid of the disc (rim included) plus the grid's
+    own spacing. The layers along z, ``s`` apart with ``s <= a``, end at both faces; each ball has radius
+    ``sqrt(a^2 + (s / 2)^2)``. Every point of the cylinder lies in a ball; the balls reach about ``a`` beyond the
+    faces (a capsule of the cylinder reaches ``radius_m``)."""
+    R, h = float(radius_m), float(half_length_m)
+    if not R > 0 or not h >= 0:
+        raise ValueError(f"radius_m, half_length_m: need > 0 and >= 0, got {radius_m}, {half_length_m}")
+    centres = np.array(
+        [
+            (
+                f * R * math.cos(2 * math.pi * (i + 0.5 * (k % 2)) / n),
+                f * R * math.sin(2 * math.pi * (i + 0.5 * (k % 2)) / n),
+            )
+            for k, (f, n) in enumerate(CUP_RINGS)
+            for i in range(n)
+        ]
+    )
+    step = R / 200
+    rr, tt = np.meshgrid(np.linspace(0.0, R, 201), np.linspace(0.0, 2 * math.pi, 1257, endpoint=False))
+    test = np.stack([rr * np.cos(tt), rr * np.sin(tt)], -1).reshape(-1, 2)
+    a = float(np.sqrt(((test[:, None] - centres[None]) ** 2).sum(-1)).min(1).max()) + step
+    n_z = max(2, math.ceil(2 * h / a) + 1)  # layers at most a apart: half gaps at most a / 2
+    zs = np.linspace(-h, h, n_z)
+    half_gap = h / (n_z - 1)
+    pts = np.array([(x, y, z) for z in zs for x, y in centres])
+    return pts, math.sqrt(a * a + half_gap * half_gap)
 
 
 def _quat_axis(quat: np.ndarray) -> np.ndarray:

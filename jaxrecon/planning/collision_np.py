@@ -186,11 +186,16 @@ class RobotSamples:
         axis in metres, geom (S,) index into ``geom_ids``, clear (S,) the clearance in metres).
       exact: optional (full, zone) :class:`ExactCubes` of the two fields' cubes: stage 4 for the samples that
         stage 3 leaves (as ``check`` does).
+      tcp_points: optional (points (C, 3) in the tcp frame, metres; clearances (C,), metres): samples rigid with
+        the tcp (the cup), checked with the cup zone's field.
     """
 
-    def __init__(self, fields: tuple[NpField, NpField], geom_ids: np.ndarray, ngeom: int, samples, exact=None):
+    def __init__(
+        self, fields: tuple[NpField, NpField], geom_ids: np.ndarray, ngeom: int, samples, exact=None, tcp_points=None
+    ):
         full, zone = fields
         self.exact = (None, None) if exact is None else tuple(exact)
+        self.tcp_points = None if tcp_points is None else tuple(np.asarray(a, np.float64) for a in tcp_points)
         if full.origin.tolist() != zone.origin.tolist() or full.shape.tolist() != zone.shape.tolist():
             raise ShapeError("fields: the full and cup-zone fields must share one grid")
         self.fields = fields
@@ -212,9 +217,16 @@ class RobotSamples:
         self._strides = full.strides
         self._shape_hi = full.shape - 0.5
 
-    def hits(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray) -> bool:
+    def hits(self, geom_xpos: np.ndarray, geom_xmat: np.ndarray, T_tcp: np.ndarray | None = None) -> bool:
         """Whether ``check`` may find a belief hit, from MuJoCo's ``geom_xpos`` (ngeom, 3) and ``geom_xmat``
-        (ngeom, 9) of the configuration."""
+        (ngeom, 9) of the configuration (and its tcp pose (4, 4), needed with ``tcp_points``)."""
+        if self.tcp_points is not None:
+            if T_tcp is None:
+                raise ShapeError("T_tcp: required with tcp_points")
+            pts, clear = self.tcp_points
+            zone = self.fields[1]
+            if zone.any_closer(pts @ T_tcp[:3, :3].T + T_tcp[:3, 3], clear, self.exact[1]):
+                return True
         w = self._s_pos @ geom_xpos
         w += self._s_axis @ geom_xmat[:, 2::3]
         w -= self._offset
