@@ -43,6 +43,7 @@ Exemptions (all that is exempted, nothing else):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import xml.etree.ElementTree as ET
 
@@ -559,6 +560,13 @@ CUP_RINGS = ((0.0, 1), (0.4, 6), (0.84, 12))
 
 
 def cylinder_cover(radius_m: float, half_length_m: float) -> tuple[np.ndarray, float]:
+    """See :func:`_cylinder_cover` (computed once per size; the caller gets its own copy of the centres)."""
+    pts, r = _cylinder_cover(float(radius_m), float(half_length_m))
+    return pts.copy(), r
+
+
+@functools.lru_cache(maxsize=8)
+def _cylinder_cover(radius_m: float, half_length_m: float) -> tuple[np.ndarray, float]:
     """Balls covering a cylinder (axis z, centred at the origin): ((S, 3) centres, metres; their radius, metres).
 
     The disc is covered by discs at the ring radii :data:`CUP_RINGS` (fractions of ``radius_m``, with the given
