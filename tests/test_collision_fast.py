@@ -18,17 +18,22 @@ from sims.world import World
 R_INTO_SHELF = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
 
 
+def _tool_configs(world, rng, n: int, low, high) -> np.ndarray:
+    """IK solutions (M <= n, 7) with the tool pointing into the shelf at random tcp positions in [low, high]."""
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = R_INTO_SHELF
+    T[:, :3, 3] = rng.uniform(low, high, (n, 3))
+    ik = RobotKinematics(world.robot).ik(T, q_seed=world.robot.q_home, restarts=2)
+    return ik.q[ik.ok]
+
+
 def test_fast_path_agrees_with_check(paper):
     rng = np.random.default_rng(0)
     with World(paper.get("8-1-1"), paper.shelf, paper.camera) as world:
         belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
-        kin = RobotKinematics(world.robot)
         # Random configurations, plus configurations with the tool in and around the shelf (near obstacles).
-        T = np.tile(np.eye(4), (300, 1, 1))
-        T[:, :3, :3] = R_INTO_SHELF
-        T[:, :3, 3] = rng.uniform([-0.15, -0.38, 0.01], [0.28, 0.38, 0.28], (300, 3))
-        ik = kin.ik(T, q_seed=world.robot.q_home, restarts=2)
-        qs = np.vstack([rng.uniform(world.q_low, world.q_high, (300, 7)), ik.q[ik.ok]])
+        tool = _tool_configs(world, rng, 300, [-0.15, -0.38, 0.01], [0.28, 0.38, 0.28])
+        qs = np.vstack([rng.uniform(world.q_low, world.q_high, (300, 7)), tool])
         assert len(qs) >= 500
         checker = BeliefCollisionChecker(world.robot, world.shelf)
         for slot in (None, int(np.flatnonzero(np.asarray(belief.status.revealed))[0])):
@@ -204,12 +209,7 @@ def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
     rng = np.random.default_rng(6)
     with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
         belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
-        kin = RobotKinematics(world.robot)
-        T = np.tile(np.eye(4), (400, 1, 1))
-        T[:, :3, :3] = R_INTO_SHELF
-        T[:, :3, 3] = rng.uniform([-0.05, -0.3, 0.02], [0.25, 0.3, 0.25], (400, 3))
-        ik = kin.ik(T, q_seed=world.robot.q_home, restarts=2)
-        qs = ik.q[ik.ok]
+        qs = _tool_configs(world, rng, 400, [-0.05, -0.3, 0.02], [0.25, 0.3, 0.25])
         checker = BeliefCollisionChecker(world.robot, world.shelf)
         checker.update(belief)
         rep = checker.check(qs)
