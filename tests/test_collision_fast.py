@@ -76,6 +76,17 @@ def test_fast_path_with_a_held_object_agrees_with_check(paper):
         held_only = ref.held & ~ref.belief & ~ref.shelf_or_self  # decided by the held part alone
         assert ref.free.sum() > 50 and held_only.sum() > 20, (ref.free.sum(), held_only.sum())
         assert not np.any(fast[held_only])
+        # The held part is exact against the obstacle cubes: where check calls the held object free, every held
+        # voxel keeps its clearance from every obstacle cube (brute force over the held obstacle voxels).
+        ws = belief.config.workspace
+        lo = np.asarray(ws.origin_m) + np.argwhere(checker._held_exact.mask) * ws.voxel_m
+        pts_tcp, _, clear, _ = checker._held
+        T_tcp = kin.fk(qs)
+        for k in np.flatnonzero(~ref.held & ~ref.shelf_or_self)[:60]:
+            p = pts_tcp @ T_tcp[k, :3, :3].T + T_tcp[k, :3, 3]
+            near = lo[np.all(np.abs(lo + ws.voxel_m / 2 - p.mean(0)) < np.ptp(p, 0) / 2 + 0.05, axis=1)]
+            gap = np.maximum(np.maximum(near[None] - p[:, None], p[:, None] - (near[None] + ws.voxel_m)), 0.0)
+            assert len(near) == 0 or np.sqrt((gap**2).sum(-1)).min() >= clear - 1e-6, k
         # Voxels around the tool behind the tcp (outside the cup zone): every configuration collides.
         checker.update(belief, held_slot=slot, T_tcp_grid=_held_pose(local, -0.09))
         few = qs[:20]
@@ -257,3 +268,38 @@ def test_the_cups_balls_cover_its_cylinder_and_barely_pass_its_face():
     for chunk in np.array_split(np.vstack([q, rim]), 20):
         assert np.sqrt(((chunk[:, None] - pts[None]) ** 2).sum(-1)).min(1).max() <= r
     assert pts[:, 2].max() + r - h < R / 3 and np.hypot(pts[:, 0], pts[:, 1]).max() + r - R < R / 6
+
+
+def test_held_voxels_with_the_exact_stage_match_a_brute_force_distance():
+    # HeldObject with ExactCubes decides a held voxel's clearance from the obstacle cubes exactly (its 10 um slack
+    # aside): against a brute-force cube distance on random poses, where the field bound alone refuses more.
+    rng = np.random.default_rng(8)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (24, 24, 24))
+    mask = rng.random(grid.shape) < 0.004
+    fine = VoxelGrid((0.0, 0.0, 0.0), 0.005, (48, 48, 48))
+    up = mask.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+    clear = 0.5 * np.sqrt(3) * 0.01 + 0.005
+    cap = collision_np.held_field_cap_m(clear, fine.voxel_m)
+    field = collision_np.NpField.of(distance.build(up, fine, pad=int(np.ceil(cap / 0.005)) + 1, cap_m=cap))
+    cube = np.stack(np.meshgrid(*[np.arange(4) * 0.01] * 3, indexing="ij"), -1).reshape(-1, 3)
+    none = np.zeros((0,))
+    args = (cube, clear, field, np.zeros((0, 2, 3)), none, none.astype(bool), np.zeros((2, 0, 3)), cap)
+    exact = collision_np.HeldObject(*args, exact=collision_np.ExactCubes(mask, grid.origin_m, grid.voxel_m))
+    bound = collision_np.HeldObject(*args)
+    lo = np.argwhere(mask) * 0.01
+    got, want, by_bound = [], [], []
+    for _ in range(300):
+        T = np.eye(4)
+        T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        T[:3, 3] = rng.uniform(0.0, 0.2, 3)
+        p = cube @ T[:3, :3].T + T[:3, 3]
+        gap = np.maximum(np.maximum(lo[None] - p[:, None], p[:, None] - (lo[None] + 0.01)), 0.0)
+        d = np.sqrt((gap**2).sum(-1)).min()
+        seg = np.zeros((0, 3))
+        got.append(exact.hits(T, seg, seg))
+        by_bound.append(bound.hits(T, seg, seg))
+        want.append(d - collision_np.FAST_SLACK_M < clear)
+    got, want, by_bound = np.array(got), np.array(want), np.array(by_bound)
+    assert want.sum() > 30 and (~want).sum() > 30
+    np.testing.assert_array_equal(got, want)
+    assert np.all(by_bound >= got) and (by_bound & ~got).sum() > 3

@@ -275,3 +275,32 @@ def test_a_picks_family_has_its_lift_accepted_by_the_approach_filter(scene):
     everything = lambda qs: np.ones(len(qs), bool)  # noqa: E731
     chain = grasping.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=everything, lift_too=True)
     assert chain is not None
+
+
+def test_a_turned_grids_grasp_point_stops_short_of_its_voxel_cubes(scene):
+    """For an object's grid turned about z (as after a turned placement), the grasp point's x lies in front of every
+    corner of the front optimistic voxels' turned cubes by at least half a voxel; an aligned grid's is unchanged."""
+    import dataclasses as dc
+
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning.primitives import grasp_point, slot_points
+
+    world, ctx = scene
+    b = ctx.belief
+    aligned = grasp_point(b, 0)
+    for yaw in (0.3, 0.785, 2.36):
+        T = np.asarray(b.models.T_world_grid, np.float64).copy()
+        c, s = np.cos(yaw), np.sin(yaw)
+        T[0, :3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+        turned = dc.replace(b, models=dc.replace(b.models, T_world_grid=jnp.asarray(T, jnp.float32)))
+        p = grasp_point(turned, 0)
+        v = b.models.grid.voxel_m
+        centres = slot_points(turned, 0, np.asarray(volumes.optimistic(turned.models))[0])
+        corners = (
+            centres[:, None, :] + (np.array(np.meshgrid(*[[-0.5, 0.5]] * 3)).reshape(3, -1).T * v) @ T[0, :3, :3].T
+        )
+        assert p[0] <= corners[..., 0].min() - v / 2 + 1e-9, yaw
+    assert np.allclose(grasp_point(b, 0), aligned)
+    v = b.models.grid.voxel_m
+    opt_front = slot_points(b, 0, np.asarray(volumes.optimistic(b.models))[0])[:, 0].min()
+    assert abs(aligned[0] - (opt_front - v / 2)) < 1e-9

@@ -346,6 +346,7 @@ class BeliefCollisionChecker:
         self._held_cap_m = None
         if held_slot is not None:  # at half the workspace voxel: the held check's distance bound is twice as tight
             held_obstacles = (net | others | target) & (True if held_exempt is None else ~held_exempt)
+            self._held_exact = collision_np.ExactCubes(held_obstacles, ws.origin_m, ws.voxel_m)
             fine = VoxelGrid(
                 ws.origin_m, ws.voxel_m / HELD_FIELD_REFINE, tuple(n * HELD_FIELD_REFINE for n in ws.shape)
             )
@@ -456,6 +457,8 @@ class BeliefCollisionChecker:
                     held_hit[i : i + n] |= np.asarray(self._held_kernel(self._held_field, self._held_boxes, *args))[:n]
         for i in np.flatnonzero(belief_hit & ~shelf_self):  # the kernel's bound is below: decide exactly
             belief_hit[i] = self._exact_belief_hit(gpos[i], gaxis[i], T_tcp[i])
+        for i in np.flatnonzero(held_hit & ~shelf_self & ~belief_hit):  # the held part, decided exactly
+            held_hit[i] = self._exact_held_hit(gpos[i], gaxis[i], T_tcp[i])
         free = ~(shelf_self | belief_hit | held_hit)
         return CollisionReport(free=free, shelf_or_self=shelf_self, belief=belief_hit, held=held_hit)
 
@@ -485,6 +488,16 @@ class BeliefCollisionChecker:
             if low.any() and self._exact[k].any_closer(pts[low], clear[low], np.argsort(bound[low] - clear[low])):
                 return True
         return False
+
+    def _exact_held_hit(self, gpos: np.ndarray, gaxis: np.ndarray, T_tcp: np.ndarray) -> bool:
+        """The held part of one configuration (robot geoms' centres and axes (G, 3), tcp pose (4, 4)) decided by the
+        numpy path of :meth:`is_free_fast`: the shelf boxes and robot segments exactly, the obstacle cubes by their
+        exact distance (:class:`collision_np.ExactCubes`), each with its 10 um slack."""
+        if self._fast is None:
+            self._fast = self._build_fast()
+        held = self._fast[1]
+        seg_a, seg_b = gpos + gaxis * self._seg_z_np[0, :, None], gpos + gaxis * self._seg_z_np[1, :, None]
+        return bool(held.hits(T_tcp, seg_a, seg_b))
 
     def _np_fields(self) -> tuple[collision_np.NpField, collision_np.NpField]:
         """The two robot fields in float64 numpy (built once per update)."""
@@ -551,6 +564,7 @@ class BeliefCollisionChecker:
                 self._rigid,
                 self._seg_tcp,
                 self._held_cap_m,
+                exact=self._held_exact,
             )
         return samples, held
 

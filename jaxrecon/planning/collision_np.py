@@ -274,6 +274,7 @@ class HeldObject:
       rigid: (G,) bool, the segments fixed in the tcp frame; ``seg_tcp``: (2, G, 3) their ends in the tcp
         frame, metres (read for the rigid segments only).
       cap_m: the field's cap, metres.
+      exact: optional :class:`ExactCubes` of the field's cubes: stage 4 for the voxels stage 3 leaves.
     """
 
     def __init__(
@@ -287,7 +288,9 @@ class HeldObject:
         seg_tcp: np.ndarray,
         cap_m: float,
         block: int = HELD_BLOCK,
+        exact: ExactCubes | None = None,
     ):
+        self.exact = exact
         pts = np.asarray(pts_tcp, np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ShapeError(f"pts_tcp: expected shape (N, 3), got {pts.shape}")
@@ -361,4 +364,4 @@ class HeldObject:
                 return True
         p = p[near_field[self.block_of[sel]]]
         unsure = f.flat[f.nearest_lin((p - f.origin) / f.voxel_m)] < self._thr
-        return bool(unsure.any() and f.any_closer(p[unsure], np.full(int(unsure.sum()), self.clear)))
+        return bool(unsure.any() and f.any_closer(p[unsure], np.full(int(unsure.sum()), self.clear), self.exact))

@@ -222,7 +222,13 @@ def slot_points(belief: Belief, slot: int, mask: np.ndarray, T_world_grid=None) 
 
 def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
     """(3,) the centre of the observed front face: x of the optimistic volume's front (voxel face), y and z the
-    mean of its front layer's voxels; None if nothing was observed."""
+    mean of its front layer's voxels; None if nothing was observed.
+
+    A grid turned about z (an object the robot set down turned) has its voxel cubes turned too, and its lattice
+    no longer sits where the first view put it against the face: the front is then taken at the cubes' most
+    forward corners (``v / 2`` times the sum of ``|R[0, :]|`` in front of the centres) and another half voxel
+    further out, so that the cup stops short of the true face rather than inside it (the approach's cup zone
+    does not check the target)."""
     opt = np.asarray(volumes.optimistic(belief.models))[slot]
     p = slot_points(belief, slot, opt)
     if len(p) == 0:
@@ -230,7 +236,10 @@ def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
     v = belief.models.grid.voxel_m
     front = p[:, 0].min()
     face = p[p[:, 0] < front + 1.5 * v]
-    return np.array([front - v / 2, face[:, 1].mean(), face[:, 2].mean()])
+    R = np.asarray(belief.models.T_world_grid[slot], np.float64)[:3, :3]
+    spread = float(np.abs(R[0]).sum())  # 1 for a world-aligned grid
+    reach = v / 2 if spread < 1 + 1e-3 else v / 2 * spread + v / 2
+    return np.array([front - reach, face[:, 1].mean(), face[:, 2].mean()])
 
 
 def tcp_pose(p) -> np.ndarray:
