@@ -256,7 +256,7 @@ def test_the_cups_balls_cover_its_cylinder_and_barely_pass_its_face():
     """The cup is checked as balls covering its cylinder: every point of the cylinder lies in a ball, and the balls
     reach less than a third of the cup's radius beyond its faces and a sixth beyond its side (a capsule reached a
     whole radius beyond the face)."""
-    from jaxrecon.planning.collision import cylinder_cover
+    from jaxrecon.planning.cover import cylinder_cover
 
     R, h = 0.0125, 0.007
     pts, r = cylinder_cover(R, h)
