@@ -371,9 +371,15 @@ def plausible_in_workspace(belief: Belief, exact: bool = True) -> np.ndarray:
 
 
 def _plausible_in_workspace(belief: Belief, exact: bool = True) -> np.ndarray:
-    """:func:`plausible_in_workspace` computed afresh (only the slots with a volume are resampled: one
-    compilation per count of such slots)."""
-    cons = plausible_volumes(belief)
+    """:func:`plausible_in_workspace` computed afresh."""
+    return cover_slots(belief, plausible_volumes(belief), exact)
+
+
+def cover_slots(belief: Belief, masks, exact: bool = True) -> np.ndarray:
+    """(n_max, Xw, Yw, Zw) bool: grid ``masks`` (n_max, X, Y, Z) resampled onto the workspace so as to cover them
+    (:func:`in_workspace` with ``cover=True`` and ``exact``); only the slots with a marked voxel are resampled
+    (one compilation per count of such slots), the others all False."""
+    cons = np.asarray(masks)
     ws = belief.config.workspace
     out = np.zeros((len(cons),) + ws.shape, bool)
     used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))

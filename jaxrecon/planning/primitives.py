@@ -256,15 +256,7 @@ def workspace_cons(belief: Belief, masks=None, exact: bool = True) -> np.ndarray
     space exempted from a check wide, ``exact=False``)."""
     if masks is None:
         return volumes.plausible_in_workspace(belief, exact)
-    cons = np.asarray(masks)
-    ws = belief.config.workspace
-    out = np.zeros((len(cons),) + ws.shape, bool)
-    used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))  # only slots with a volume (a compile per count)
-    if len(used):
-        m = belief.models
-        sub = dataclasses.replace(m, T_world_grid=m.T_world_grid[used])
-        out[used] = np.asarray(volumes.in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True, exact=exact))
-    return out
+    return volumes.cover_slots(belief, masks, exact)
 
 
 def _ws_lookup(belief: Belief, mask_ws: np.ndarray, pts: np.ndarray) -> np.ndarray:
