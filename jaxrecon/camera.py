@@ -57,6 +57,16 @@ class Camera:
         return (self.height, self.width)
 
 
+def backproject(depth_m: jax.Array, camera: Camera) -> jax.Array:
+    """(H, W, 3) world points of every pixel (meaningless where depth is 0), metres."""
+    H, W = depth_m.shape
+    v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
+    K = camera.K
+    p_cam = jnp.stack([(u - K[0, 2]) / K[0, 0] * depth_m, (v - K[1, 2]) / K[1, 1] * depth_m, depth_m], axis=-1)
+    R, t = camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3]
+    return (p_cam - t) @ R  # R^T (p_cam - t) for every pixel
+
+
 def project(points_world: jax.Array, camera: Camera) -> tuple[jax.Array, jax.Array]:
     """Project world points into the image.
 

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from jaxrecon.polygons import convex_hull_2d
 from sims.instances import CameraSpec, ObjectSpec, footprint_polygon
 from sims.scene import camera_axes
 
@@ -18,27 +19,6 @@ from sims.scene import camera_axes
 HIDDEN_MARGIN_PX = 0.5
 #: Vertices of the polygons that approximate a cylinder's rims in the occlusion check.
 _RIM_VERTICES = 48
-
-
-def _convex_hull(points: np.ndarray) -> np.ndarray:
-    """Counter-clockwise convex hull (k, 2) of 2D points (Andrew's monotone chain)."""
-    pts = sorted(set(map(tuple, np.round(points, 12))))
-    if len(pts) <= 2:
-        return np.array(pts)
-
-    def half(seq):
-        out: list[tuple[float, float]] = []
-        for p in seq:
-            while len(out) >= 2:
-                (ax, ay), (bx, by) = out[-2], out[-1]
-                if (bx - ax) * (p[1] - ay) - (by - ay) * (p[0] - ax) > 0:
-                    break
-                out.pop()
-            out.append(p)
-        return out
-
-    lower, upper = half(pts), half(reversed(pts))
-    return np.array(lower[:-1] + upper[:-1])
 
 
 def _object_points(obj: ObjectSpec, outer: bool) -> np.ndarray:
@@ -73,7 +53,7 @@ def image_outline(obj: ObjectSpec, camera: CameraSpec, *, outer: bool) -> np.nda
     z = rel @ forward
     if np.any(z <= 0):
         raise ValueError("object reaches behind the camera")
-    return _convex_hull(np.stack([rel @ right / z, rel @ up / z], axis=1))
+    return convex_hull_2d(np.stack([rel @ right / z, rel @ up / z], axis=1))
 
 
 def _inside_with_margin(points: np.ndarray, hull: np.ndarray, margin: float) -> bool:

@@ -110,36 +110,6 @@ def test_refuses_a_target_whose_extraction_sweep_meets_unrevealed_space(scene):
     assert world.audit.motions == n
 
 
-def test_the_lift_check_sees_an_object_observed_above_the_top(scene):
-    """Object 0's first-view belief lifts cleanly. Another slot given object 0's grid and an observed surface two
-    voxels over each of its observed columns' tops: the lift meets it."""
-    from jaxrecon.perception import volumes
-    from jaxrecon.planning.primitives import lift_sweep_problem
-
-    _, ctx = scene
-    b = ctx.belief
-    assert lift_sweep_problem(b, 0, 0.02) == ""
-    opt = np.asarray(volumes.optimistic(b.models))[0]
-    top = np.zeros_like(opt)
-    top[:, :, :-1] = opt[:, :, :-1] & ~opt[:, :, 1:]  # each observed column's top voxel
-    above = np.zeros_like(opt)
-    above[:, :, 2:] = top[:, :, :-2]  # two voxels over it (within the 2 cm lift of 6 mm voxels)
-    assert above.sum() > 0
-    k = int(np.flatnonzero(np.asarray(b.models.label) < 0)[0])  # a free slot
-    m = b.models
-    tsdf, weight = np.array(m.tsdf), np.array(m.weight)
-    tsdf[k], weight[k] = 1.0, 1.0  # observed empty ...
-    tsdf[k][above] = -0.5  # ... but for a surface over object 0
-    models = dataclasses.replace(
-        m,
-        tsdf=jnp.asarray(tsdf),
-        weight=jnp.asarray(weight),
-        label=m.label.at[k].set(k),
-        T_world_grid=m.T_world_grid.at[k].set(m.T_world_grid[0]),
-    )
-    assert f"meet objects [{k}]" in lift_sweep_problem(dataclasses.replace(b, models=models), 0, 0.02)
-
-
 def test_the_extraction_check_meets_a_neighbours_observed_surface(scene):
     """A slot not yet reconstructed, given object 0's grid and a block of voxels observed in front of object 0's
     face at its height: the pull meets it."""

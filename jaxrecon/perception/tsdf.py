@@ -50,6 +50,7 @@ from jax import lax
 
 from jaxrecon.camera import Camera, check_images, pixel_of
 from jaxrecon.env import SEG_ROBOT, ShapeError
+from jaxrecon.perception import footprint
 from jaxrecon.perception.grid import VoxelGrid
 
 #: Default voxel edge of an object grid, metres (about one pixel's footprint at the shelf).
@@ -82,6 +83,9 @@ class ObjectModels:
       weight: (B, X, Y, Z) float32 fusion weight; 0 = never observed.
       T_world_grid: (B, 4, 4) float32 pose of each slot's grid frame in the world.
       label: (B,) int32 segmentation id each slot models; -1 = unused (never updated).
+      footprint_xy, footprint_h: (B, K, 2) and (B, K) float32, the observed footprint of each slot: its
+        farthest back-projected surface point along each of K grid-plane directions, grid-frame metres, and
+        its support value (-inf: none seen); see :mod:`jaxrecon.perception.footprint`.
       grid: the shared object grid, voxel centres in the grid frame (static).
       trunc_m: truncation distance, metres (static).
       max_weight: cap of the weight (static).
@@ -91,6 +95,8 @@ class ObjectModels:
     weight: jax.Array
     T_world_grid: jax.Array
     label: jax.Array
+    footprint_xy: jax.Array
+    footprint_h: jax.Array
     grid: VoxelGrid = dataclasses.field(metadata=dict(static=True))
     trunc_m: float = dataclasses.field(metadata=dict(static=True))
     max_weight: float = dataclasses.field(default=DEFAULT_MAX_WEIGHT, metadata=dict(static=True))
@@ -119,11 +125,14 @@ def init_models(
     if n_slots < 1 or not trunc_m > 0 or not max_weight >= 1:
         raise ValueError(f"need n_slots >= 1, trunc_m > 0, max_weight >= 1; got {n_slots}, {trunc_m}, {max_weight}")
     shape = (int(n_slots), *grid.shape)
+    footprint_xy, footprint_h = footprint.empty(int(n_slots))
     return ObjectModels(
         tsdf=jnp.ones(shape, jnp.float32),
         weight=jnp.zeros(shape, jnp.float32),
         T_world_grid=jnp.tile(jnp.eye(4, dtype=jnp.float32), (int(n_slots), 1, 1)),
         label=jnp.full((int(n_slots),), UNUSED, jnp.int32),
+        footprint_xy=footprint_xy,
+        footprint_h=footprint_h,
         grid=grid,
         trunc_m=trunc_m,
         max_weight=float(max_weight),
@@ -155,6 +164,7 @@ def _activate(models: ObjectModels, slot: jax.Array, label: jax.Array, T_world_g
         weight=models.weight.at[slot].set(0.0),
         T_world_grid=models.T_world_grid.at[slot].set(jnp.asarray(T_world_grid, jnp.float32)),
         label=models.label.at[slot].set(label),
+        footprint_h=models.footprint_h.at[slot].set(-jnp.inf),
     )
 
 
@@ -203,8 +213,11 @@ def _recentre(models: ObjectModels, slot: jax.Array, shift: jax.Array) -> Object
     T = models.T_world_grid[slot]
     offset = shift.astype(jnp.float32) * models.grid.voxel_m
     T = T.at[:3, 3].add(T[:3, :3] @ offset)
+    fxy, fh = footprint.shift(models.footprint_xy[slot], models.footprint_h[slot], offset[:2])
     return dataclasses.replace(
         models,
+        footprint_xy=models.footprint_xy.at[slot].set(fxy),
+        footprint_h=models.footprint_h.at[slot].set(fh),
         tsdf=models.tsdf.at[slot].set(tsdf),
         weight=models.weight.at[slot].set(weight),
         T_world_grid=models.T_world_grid.at[slot].set(T),
@@ -322,6 +335,12 @@ def check_models(models: ObjectModels) -> None:
         raise ShapeError(f"models.T_world_grid: expected shape {(B, 4, 4)}, got {np.shape(models.T_world_grid)}")
     if not np.all(np.isfinite(np.asarray(models.T_world_grid))):
         raise ShapeError("models.T_world_grid: contains non-finite values")
+    K = np.shape(models.footprint_h)[-1] if np.ndim(models.footprint_h) == 2 else None
+    if np.shape(models.footprint_h) != (B, K) or np.shape(models.footprint_xy) != (B, K, 2):
+        raise ShapeError(
+            f"models.footprint_xy, footprint_h: expected shapes (B, K, 2) and (B, K) with B = {B}, got "
+            f"{np.shape(models.footprint_xy)} and {np.shape(models.footprint_h)}"
+        )
 
 
 def fuse(models: ObjectModels, camera: Camera, depth_m, seg) -> ObjectModels:

@@ -4,7 +4,7 @@ Per frame: the held object's grid takes its pose from the robot; the workspace's
 labelled and intersected into the net occlusion; image cues give the occlusion order, the
 uncertainty flags and the statuses; newly seen objects get a model slot, and the grids of
 objects still at their first pose grow (recentre) to keep their visible points inside; then
-every object model fuses the frame.
+every object model fuses the frame, and its observed footprint (:mod:`footprint`) the frame's pixels.
 """
 
 from __future__ import annotations
@@ -15,21 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrecon.camera import Camera, check_images
+from jaxrecon.camera import Camera, backproject, check_images
 from jaxrecon.env import Observation, ShapeError
-from jaxrecon.perception import occlusion, order, tsdf
+from jaxrecon.perception import footprint, occlusion, order, tsdf
 from jaxrecon.perception.belief import Belief, PerceptionConfig
-
-
-def backproject(depth_m: jax.Array, camera: Camera) -> jax.Array:
-    """(H, W, 3) world points of every pixel (meaningless where depth is 0), metres."""
-    H, W = depth_m.shape
-    v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
-    K = camera.K
-    p_cam = jnp.stack([(u - K[0, 2]) / K[0, 0] * depth_m, (v - K[1, 2]) / K[1, 1] * depth_m, depth_m], axis=-1)
-    R, t = camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3]
-    return (p_cam - t) @ R  # R^T (p_cam - t) for every pixel
-
 
 #: Visible bounds are taken from every BOUNDS_STRIDE-th pixel along each image axis (a 4x cheaper
 #: scatter); the bounds may then fall short by up to (stride - 1) pixels, about 7 mm at the shelf,
@@ -106,7 +95,8 @@ def _activate_new(
         return tsdf_v, jnp.where(free, 1.0, weight)  # observed empty: tsdf 1 with a weight of one observation
 
     tsdf_v, weight = jax.lax.cond(jnp.any(new), reset, lambda a: a, (models.tsdf, models.weight))
-    return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T, label=label)
+    footprint_h = jnp.where(new[:, None], -jnp.inf, models.footprint_h)
+    return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T, label=label, footprint_h=footprint_h)
 
 
 def _deep_free(net_occluded, T_world_grid, config: PerceptionConfig):
@@ -158,8 +148,10 @@ def slot_layout(belief: Belief, camera: Camera, depth_m, seg) -> tuple[jax.Array
 def recentre_all(models: tsdf.ObjectModels, shift) -> tsdf.ObjectModels:
     """Shift every slot's axis-aligned grid by ``shift`` (n_max, 3) whole voxels, keeping world-space content."""
     tsdf_v, weight = jax.vmap(tsdf.shift_slot)(models.tsdf, models.weight, shift)
-    T = models.T_world_grid.at[:, :3, 3].add(shift.astype(jnp.float32) * models.grid.voxel_m)
-    return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T)
+    offset = shift.astype(jnp.float32) * models.grid.voxel_m
+    T = models.T_world_grid.at[:, :3, 3].add(offset)
+    fxy, fh = footprint.shift(models.footprint_xy, models.footprint_h, offset[:, :2])
+    return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T, footprint_xy=fxy, footprint_h=fh)
 
 
 @jax.jit
@@ -192,6 +184,10 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
     status = order._update(belief.status, in_front, flags, counts)
     models = _activate_new(models, counts, lo, hi, cfg, belief.net_occluded)  # what the frames before saw
     models = tsdf.fuse_models(models, camera, depth_m, seg)
+    fxy, fh = footprint.fuse(
+        models.footprint_xy, models.footprint_h, models.T_world_grid, models.label, camera, depth_m, seg
+    )
+    models = dataclasses.replace(models, footprint_xy=fxy, footprint_h=fh)
     return dataclasses.replace(
         belief,
         net_occluded=net,

@@ -24,13 +24,13 @@ from jaxrecon.planning.primitives import (
     Planner,
     extraction_problem,
     grasp_point,
-    lift_sweep_problem,
     mark_outside_empty,
     rest_problem,
     set_grid_pose,
     slot_points,
     tcp_pose,
 )
+from jaxrecon.planning.stacking import lift_sweep_problem
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,8 +14,9 @@ never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is 
 * The 2 cm vertical lift after attaching (and the matching lowering before detaching) cannot be checked with
   the held-object checker: at rest the held volume's bottom voxels straddle the floor. It is checked instead
   by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
-  pose by the held check, and (c) :func:`lift_sweep_problem` (objects do not stack: nothing may be seen above
-  the observed top).
+  pose by the held check (the shelf), and (c) the paper's no-stacking assumption: the line keeps the object's
+  top-down projection, whose columns hold no other object; :func:`stacking.lift_sweep_problem` refuses when
+  what was seen contradicts it (:mod:`jaxrecon.planning.stacking`).
 * Held-volume exemption along the lift and the extraction (and their reverses when putting back): the space the
   held volume sweeps on these two lines is checked before anything moves, cube by cube, against every other
   object's volume and never-observed-free space outside the held object's own rest volume
@@ -421,45 +422,6 @@ def _grid_lookup(belief: Belief, slot: int, mask: np.ndarray, pts: np.ndarray) -
     k = idx[inside]
     out[inside] = np.asarray(mask)[k[:, 0], k[:, 1], k[:, 2]]
     return out
-
-
-def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
-    """Why lifting ``slot`` (at its belief pose) by ``lift_m`` would move it into unsafe space, or "".
-
-    Objects do not stack (the paper's assumption), so the columns over the object's true footprint hold no other
-    object and lifting it cannot meet one; the shelf is checked by the held check at the lifted pose. This is
-    a check of that assumption where it can be seen: over every grid column of the observed (optimistic)
-    volume, the voxels from the column's top up by ``lift_m``, as whole cubes (their 8 corners), must not overlap
-    any other object's plausible volume (looked up in its own grid, as :func:`extraction_problem` does) and
-    (their 8 corners), stay out of never-observed-free workspace voxels other than this object's own volume.
-    (The grid is axis-aligned with world z.)
-    """
-    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
-    if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
-        return "the grid is not upright"
-    opt = np.asarray(volumes.optimistic(belief.models))[slot]
-    g = belief.models.grid
-    top = np.where(opt.any(axis=2), opt.shape[2] - 1 - np.argmax(opt[:, :, ::-1], axis=2), -1)
-    n = math.ceil(lift_m / g.voxel_m) + 1
-    cols = np.argwhere(top >= 0)
-    if len(cols) == 0:
-        return "no observed volume"
-    ext = np.concatenate([np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)])
-    local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
-    pts = local @ T[:3, :3].T + T[:3, 3]
-    vols = volumes.plausible_volumes(belief)
-    active = np.flatnonzero(np.asarray(belief.models.label) >= 0)
-    half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
-    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
-    corners = pts[:, None, :] + half * signs[None]
-    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
-    if hit:
-        return f"the voxels swept by the lift of object {slot} meet objects {hit}"
-    net = np.asarray(belief.net_occluded) & ~workspace_cons(belief, exact=False)[slot]
-    hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
-    if hidden.any():
-        return f"{int(hidden.sum())} of {len(pts)} voxels swept by the lift meet never-observed-free space"
-    return ""
 
 
 def rest_problem(belief: Belief, slot: int, T_world_grid: np.ndarray, floor_band_m: float = 0.0) -> str:

@@ -1,0 +1,93 @@
+"""Observed footprints: what each object's top-down projection is known to contain.
+
+Per object slot, of all the back-projected pixels of its mask seen so far, the one farthest along each of K
+directions of its grid's xy plane is kept (its xy in the grid frame, and how far it reaches: its support
+value). Kept in the grid frame, the points ride with the object when it is carried.
+
+Every pixel of an object's mask with a depth return is a point on its surface: the sim's depth is exact,
+and segmentation and depth come from one rasterisation. The convex hull of the kept points (the *observed
+footprint*, the hull of :func:`points_world`) therefore lies inside the object's top-down projection
+wherever that projection is convex (the paper's cylinders and prisms). It is the hull of every point seen, up to the
+directions between the K kept ones: a circle of radius r loses at most r (1 - cos(pi / K)), 0.2 mm for
+r = 4 cm and K = 32.
+
+``xy`` (B, K, 2) float32 and ``h`` (B, K) float32 are fields of :class:`tsdf.ObjectModels` (``footprint_xy``,
+``footprint_h``); ``h`` is -inf where a slot has seen no point. The kernels here are pure and traceable.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrecon.camera import Camera, backproject
+
+#: Number of directions kept per slot.
+N_DIRECTIONS = 32
+
+
+def directions(k: int = N_DIRECTIONS) -> np.ndarray:
+    """(k, 2) float32 unit vectors at angles 2 pi i / k in the grid's xy plane."""
+    a = 2 * math.pi * np.arange(k) / k
+    return np.stack([np.cos(a), np.sin(a)], axis=1).astype(np.float32)
+
+
+def empty(n_slots: int, k: int = N_DIRECTIONS) -> tuple[jax.Array, jax.Array]:
+    """(xy (n_slots, k, 2) zeros, h (n_slots, k) -inf): no point seen."""
+    return jnp.zeros((n_slots, k, 2), jnp.float32), jnp.full((n_slots, k), -jnp.inf, jnp.float32)
+
+
+def fuse(xy, h, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.Array, jax.Array]:
+    """The footprints with one frame's pixels added (pure, traceable; no input checks).
+
+    Args:
+      xy: (B, K, 2) float32 kept points, grid-frame metres; h: (B, K) float32 their support values.
+      T_world_grid: (B, 4, 4) slot grid poses (at this frame); label: (B,) int32 slot labels (-1 unused).
+      camera: the frame's camera; depth_m: (H, W) camera z, metres (0: no return); seg: (H, W) int32 labels.
+
+    Returns:
+      (xy, h) updated: per slot and direction, the farther of the kept point and this frame's farthest pixel of
+      the slot's label (pixels of other labels, without a return, or of unused slots change nothing).
+    """
+    B, K = h.shape
+    pts = backproject(depth_m, camera).reshape(-1, 3)
+    lab = seg.reshape(-1)
+    slot_of_label = (
+        jnp.full((B + 1,), B, jnp.int32)
+        .at[jnp.where(label >= 0, label, B)]
+        .set(jnp.arange(B, dtype=jnp.int32), mode="drop")
+    )  # label -> slot (B: none)
+    s = jnp.where((lab >= 0) & (lab < B) & (depth_m.reshape(-1) > 0), slot_of_label[jnp.clip(lab, 0, B)], B)
+    T = T_world_grid[jnp.minimum(s, B - 1)]  # (N, 4, 4)
+    local = jnp.einsum("nji,nj->ni", T[:, :3, :3], pts - T[:, :3, 3])  # R^T (p - t): grid frame
+    proj = local[:, :2] @ jnp.asarray(directions(K)).T  # (N, K)
+    best = jax.ops.segment_max(proj, s, num_segments=B + 1)  # (B + 1, K), -inf where empty
+    at_best = proj >= best[s]
+    index = jnp.arange(proj.shape[0], dtype=jnp.int32)[:, None]
+    winner = jax.ops.segment_max(jnp.where(at_best, index, -1), s, num_segments=B + 1)[:B]  # (B, K)
+    new_xy = local[jnp.maximum(winner, 0), :2]  # (B, K, 2)
+    better = best[:B] > h
+    return jnp.where(better[..., None], new_xy, xy), jnp.where(better, best[:B], h)
+
+
+def shift(xy, h, offset_xy) -> tuple[jax.Array, jax.Array]:
+    """The kept points of slots whose grid frame moved by ``offset_xy`` (..., 2) metres along its own x and y
+    (:func:`tsdf.recentre`): the same world points in the new frame."""
+    offset = jnp.asarray(offset_xy, jnp.float32)
+    dh = offset @ jnp.asarray(directions(h.shape[-1])).T
+    return xy - offset[..., None, :], h - dh
+
+
+def points(models, slot: int) -> np.ndarray:
+    """(M, 2) float64 grid-frame xy of ``slot``'s kept points (M <= K; none if nothing was seen)."""
+    h = np.asarray(models.footprint_h[slot])
+    return np.asarray(models.footprint_xy[slot], np.float64)[np.isfinite(h)]
+
+
+def points_world(models, slot: int) -> np.ndarray:
+    """(M, 2) world xy of ``slot``'s kept points, for an upright grid (its z axis along world z)."""
+    T = np.asarray(models.T_world_grid[slot], np.float64)
+    return points(models, slot) @ T[:2, :2].T + T[:2, 3]

@@ -1,0 +1,101 @@
+"""Observed footprints (jaxrecon.perception.footprint): the kernel against a numpy oracle, jitted and not; the
+kept points inside the true objects' top-down projections on paper instances; recentring and activation."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from jaxrecon.camera import Camera
+from jaxrecon.perception import footprint, tsdf
+from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.update import perceive
+from sims.geometry import points_inside
+from sims.world import World
+
+
+def _oracle(depth_m, seg, camera: Camera, T_world_grid, n_slots: int, k: int):
+    """Per slot (label = slot) the support value of its pixels along each direction, in numpy float64."""
+    H, W = depth_m.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    K = np.asarray(camera.K, np.float64)
+    z = depth_m.astype(np.float64)
+    p_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1).reshape(-1, 3)
+    T_wc = np.linalg.inv(np.asarray(camera.T_cam_world, np.float64))
+    p = p_cam @ T_wc[:3, :3].T + T_wc[:3, 3]
+    dirs = footprint.directions(k).astype(np.float64)
+    h = np.full((n_slots, k), -np.inf)
+    for s in range(n_slots):
+        sel = (seg.reshape(-1) == s) & (z.reshape(-1) > 0)
+        if sel.any():
+            T = np.asarray(T_world_grid[s], np.float64)
+            local = (p[sel] - T[:3, 3]) @ T[:3, :3]
+            h[s] = (local[:, :2] @ dirs.T).max(axis=0)
+    return h
+
+
+@pytest.fixture(scope="module")
+def first_view(paper):
+    with World(paper.get("8-2-3"), paper.shelf, paper.camera) as world:
+        config = PerceptionConfig.for_shelf(world.shelf)
+        obs = world.observe()
+        belief = perceive(init_belief(config), obs)
+        poses = world.truth.object_poses()
+        objects = world.instance.objects
+    return obs, belief, poses, objects
+
+
+def test_fuse_matches_a_numpy_oracle_jitted_and_not(first_view):
+    obs, belief, _, _ = first_view
+    m = belief.models
+    cam = Camera.from_info(obs.camera)
+    xy0, h0 = footprint.empty(m.n_slots)
+    args = (xy0, h0, m.T_world_grid, m.label, cam, np.asarray(obs.depth_m), np.asarray(obs.seg))
+    xy, h = jax.jit(footprint.fuse)(*args)
+    with jax.disable_jit():
+        xy_e, h_e = footprint.fuse(*args)
+    want = _oracle(obs.depth_m, obs.seg, cam, m.T_world_grid, m.n_slots, footprint.N_DIRECTIONS)
+    seen = np.isfinite(want)
+    assert seen.any(axis=1).sum() >= 5
+    np.testing.assert_array_equal(np.isfinite(np.asarray(h)), seen)
+    np.testing.assert_allclose(np.asarray(h)[seen], want[seen], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(h_e)[seen], want[seen], atol=2e-5)
+    # Each kept point reaches its direction's support value; the perceived belief holds the same.
+    dirs = footprint.directions()
+    np.testing.assert_allclose(np.einsum("bkj,kj->bk", np.asarray(xy), dirs)[seen], want[seen], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(m.footprint_h)[seen], want[seen], atol=2e-5)
+    # A second fusion of the same frame changes nothing.
+    xy2, h2 = footprint.fuse(xy, h, *args[2:])
+    np.testing.assert_allclose(np.asarray(h2), np.asarray(h), atol=1e-6)
+
+
+def test_kept_points_lie_in_the_true_top_down_projections(first_view):
+    """Every kept point of every seen object lies within 0.1 mm of its object's top-down projection."""
+    _, belief, poses, objects = first_view
+    m = belief.models
+    checked = 0
+    for s in np.flatnonzero(np.asarray(m.label) >= 0):
+        pts = footprint.points_world(m, int(s))
+        assert len(pts) > 0
+        at_centre = np.c_[pts, np.full(len(pts), poses[s][2, 3])]  # the projection, at the object's mid-height
+        inside = points_inside(objects[s], poses[s], at_centre, pad_m=1e-4)
+        assert inside.all(), (s, pts[~inside])
+        checked += 1
+    assert checked >= 5
+
+
+def test_recentring_and_activation(first_view):
+    _, belief, _, _ = first_view
+    m = belief.models
+    s = int(np.flatnonzero(np.asarray(m.label) >= 0)[0])
+    before = footprint.points_world(m, s)
+    moved = tsdf.recentre(m, s, np.array([2, -3, 1]))
+    assert not np.allclose(moved.footprint_xy[s], m.footprint_xy[s])
+    np.testing.assert_allclose(footprint.points_world(moved, s), before, atol=1e-6)
+    dirs = footprint.directions()
+    np.testing.assert_allclose(
+        np.einsum("kj,kj->k", np.asarray(moved.footprint_xy[s]), dirs), np.asarray(moved.footprint_h[s]), atol=1e-6
+    )
+    fresh = tsdf.activate(m, s, s, np.asarray(m.T_world_grid[s]))
+    assert len(footprint.points(fresh, s)) == 0 and len(footprint.points(m, s)) > 0
