@@ -247,30 +247,59 @@ def test_a_picks_family_has_its_lift_accepted_by_the_approach_filter(scene):
     assert chain is not None
 
 
-def test_a_turned_grids_grasp_point_stops_short_of_its_voxel_cubes(scene):
-    """For an object's grid turned about z (as after a turned placement), the grasp point's x lies in front of every
-    corner of the front optimistic voxels' turned cubes by at least half a voxel; an aligned grid's is unchanged."""
+def _true_front_x(obj: ObjectSpec, xy, yaw: float) -> float:
+    """World x of the front-most point of an upright box or cylinder centred at ``xy`` turned by ``yaw``."""
+    if obj.shape == "cylinder":
+        return float(xy[0]) - obj.radius
+    c, s = np.cos(yaw), np.sin(yaw)
+    hx, hy = obj.size[0] / 2, obj.size[1] / 2
+    return float(xy[0]) - (abs(c) * hx + abs(s) * hy)
+
+
+def test_grasp_points_stand_just_in_front_of_the_true_faces(paper):
+    """First view of a box turned 0.4 rad, an aligned box and a cylinder: each grasp point lies in front of its
+    object's true front-most point, by at most 2 mm. The objects and their grids turned about each object's
+    centre and a frame fused (as after a turned placement): the same. Without footprints (the voxel rule),
+    the turned grids' grasp points stay in front of the true faces, before the new frame and after."""
     import dataclasses as dc
 
-    from jaxrecon.perception import volumes
-    from jaxrecon.planning.primitives import grasp_point, slot_points
+    from jaxrecon.perception import PerceptionConfig, init_belief, perceive
+    from jaxrecon.planning.primitives import grasp_point
 
-    world, ctx = scene
-    b = ctx.belief
-    aligned = grasp_point(b, 0)
-    for yaw in (0.3, 0.785, 2.36):
-        T = np.asarray(b.models.T_world_grid, np.float64).copy()
-        c, s = np.cos(yaw), np.sin(yaw)
-        T[0, :3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-        turned = dc.replace(b, models=dc.replace(b.models, T_world_grid=jnp.asarray(T, jnp.float32)))
-        p = grasp_point(turned, 0)
-        v = b.models.grid.voxel_m
-        centres = slot_points(turned, 0, np.asarray(volumes.optimistic(turned.models))[0])
-        corners = (
-            centres[:, None, :] + (np.array(np.meshgrid(*[[-0.5, 0.5]] * 3)).reshape(3, -1).T * v) @ T[0, :3, :3].T
-        )
-        assert p[0] <= corners[..., 0].min() - v / 2 + 1e-9, yaw
-    assert np.allclose(grasp_point(b, 0), aligned)
-    v = b.models.grid.voxel_m
-    opt_front = slot_points(b, 0, np.asarray(volumes.optimistic(b.models))[0])[:, 0].min()
-    assert abs(aligned[0] - (opt_front - v / 2)) < 1e-9
+    objects = (
+        ObjectSpec("box", (0.08, -0.15, 0.046), 0.4, size=(0.05, 0.08, 0.09)),
+        ObjectSpec("box", (0.07, 0.02, 0.046), 0.0, size=(0.04, 0.06, 0.09)),
+        ObjectSpec("cylinder", (0.08, 0.2, 0.046), 0.0, radius=0.02, height=0.09),
+    )
+    instance = Instance(name="faces", n_objects=3, level=1, objects=objects)
+
+    def without_footprints(b):
+        return dc.replace(b, models=dc.replace(b.models, footprint_h=jnp.full_like(b.models.footprint_h, -jnp.inf)))
+
+    with World(instance, paper.shelf, paper.camera) as world:
+        first = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
+        for k, obj in enumerate(objects):
+            gap = _true_front_x(obj, obj.position, obj.yaw) - grasp_point(first, k)[0]
+            assert 0 < gap <= 2e-3, (k, gap)
+        for yaw in (0.3, 0.785, 2.36):
+            c, s = np.cos(yaw), np.sin(yaw)
+            Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            T = np.asarray(first.models.T_world_grid, np.float64).copy()
+            for k, obj in enumerate(objects):
+                centre = np.asarray(obj.position)
+                T[k, :3, :3] = Rz @ T[k, :3, :3]
+                T[k, :3, 3] = Rz @ (T[k, :3, 3] - centre) + centre
+                T_obj = np.eye(4)
+                a = obj.yaw + yaw
+                T_obj[:3, :3] = [[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]]
+                T_obj[:3, 3] = centre
+                world.truth.set_object_pose(k, T_obj)
+            models = dc.replace(first.models, T_world_grid=jnp.asarray(T, jnp.float32))
+            stale = dc.replace(first, models=models, moved=first.moved.at[:3].set(True))
+            fresh = perceive(stale, world.observe())
+            for k, obj in enumerate(objects):
+                true_x = _true_front_x(obj, obj.position, obj.yaw + yaw)
+                for b in (stale, fresh):
+                    assert true_x - grasp_point(without_footprints(b), k)[0] > 0, (yaw, k)
+                gap = true_x - grasp_point(fresh, k)[0]
+                assert 0 < gap <= 2e-3, (yaw, k, gap)

@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrecon.env import Environment
-from jaxrecon.perception import order, volumes
+from jaxrecon.perception import footprint, order, volumes
 from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
 from jaxrecon.perception.update import perceive
 from jaxrecon.planning.collision import BeliefCollisionChecker
@@ -221,15 +221,29 @@ def slot_points(belief: Belief, slot: int, mask: np.ndarray, T_world_grid=None) 
     return belief.models.grid.centres_np()[np.asarray(mask)] @ T[:3, :3].T + T[:3, 3]
 
 
-def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
-    """(3,) the centre of the observed front face: x of the optimistic volume's front (voxel face), y and z the
-    mean of its front layer's voxels; None if nothing was observed.
+#: The grasp point stands this far in front of the observed footprint's front-most point, metres: the true front
+#: may lie ahead of it by the pixel sampling of a curved face (a 1.5 cm cylinder seen at 7 mm pixels: 0.4 mm)
+#: and the footprint's direction sampling (0.26 mm for an 11 cm object, :mod:`jaxrecon.perception.footprint`).
+FOOTPRINT_FACE_MARGIN_M = 5e-4
 
-    A grid turned about z (an object the robot set down turned) has its voxel cubes turned too, and its lattice
-    no longer sits where the first view put it against the face: the front is then taken at the cubes' most
-    forward corners (``v / 2`` times the sum of ``|R[0, :]|`` in front of the centres) and another half voxel
-    further out, so that the cup stops short of the true face rather than inside it (the approach's cup zone
-    does not check the target)."""
+
+def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
+    """(3,) the centre of the observed front face, world metres; None if nothing was observed.
+
+    y and z: the mean of the front layer of the optimistic volume (voxel centres within 1.5 voxels of its
+    front-most one). x, for an upright grid with an observed footprint (:mod:`jaxrecon.perception.footprint`):
+    the footprint's front-most point (an exact surface point) less ``FOOTPRINT_FACE_MARGIN_M``. This rests on
+    the footprint holding the object's true front: the front-most point of an unoccluded convex object faces
+    the camera, and the planner senses after every placement (a grid turned in the belief with no frame since
+    can bring an unseen back to the front). After several views the optimistic voxels can reach a voxel past
+    the true face (the negative band behind silhouettes): taking x from them left the cup 8.5 mm short of a
+    reconstructed object, past the attach's 5 mm.
+
+    Without a footprint, or for a tilted grid, x is the farther out of two points. One is the optimistic
+    volume's front voxel face: for a grid turned about z, its turned cubes' most forward corners (``v / 2``
+    times the sum of ``|R[0, :]|`` in front of the centres) and another half voxel further out. The other is
+    half a voxel in front of the plausible volume's cubes. So the cup stops short of the true face rather than
+    inside it (the approach's cup zone does not check the target)."""
     opt = np.asarray(volumes.optimistic(belief.models))[slot]
     p = slot_points(belief, slot, opt)
     if len(p) == 0:
@@ -237,10 +251,15 @@ def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
     v = belief.models.grid.voxel_m
     front = p[:, 0].min()
     face = p[p[:, 0] < front + 1.5 * v]
-    R = np.asarray(belief.models.T_world_grid[slot], np.float64)[:3, :3]
-    spread = float(np.abs(R[0]).sum())  # 1 for a world-aligned grid
+    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    seen = footprint.points_world(belief.models, slot)
+    if len(seen) >= 3 and np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):
+        return np.array([seen[:, 0].min() - FOOTPRINT_FACE_MARGIN_M, face[:, 1].mean(), face[:, 2].mean()])
+    spread = float(np.abs(T[0, :3]).sum())  # 1 for a world-aligned grid: cube corners this many v / 2 ahead
     reach = v / 2 if spread < 1 + 1e-3 else v / 2 * spread + v / 2
-    return np.array([front - reach, face[:, 1].mean(), face[:, 2].mean()])
+    plausible = slot_points(belief, slot, volumes.plausible_volumes(belief)[slot])
+    cons_front = plausible[:, 0].min() - v / 2 * spread if len(plausible) else np.inf
+    return np.array([min(front - reach, cons_front - v / 2), face[:, 1].mean(), face[:, 2].mean()])
 
 
 def tcp_pose(p) -> np.ndarray:
