@@ -61,6 +61,12 @@ def backproject(depth_m: jax.Array, camera: Camera) -> jax.Array:
     """(H, W, 3) world points of every pixel (meaningless where depth is 0), metres."""
     H, W = depth_m.shape
     v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
+    return backproject_pixels(u, v, depth_m, camera)
+
+
+def backproject_pixels(u: jax.Array, v: jax.Array, depth_m: jax.Array, camera: Camera) -> jax.Array:
+    """(..., 3) world points of pixels at columns ``u`` and rows ``v`` (float, any equal shapes) with camera-z
+    depths ``depth_m``, metres."""
     K = camera.K
     p_cam = jnp.stack([(u - K[0, 2]) / K[0, 0] * depth_m, (v - K[1, 2]) / K[1, 1] * depth_m, depth_m], axis=-1)
     R, t = camera.T_cam_world[:3, :3], camera.T_cam_world[:3, 3]

@@ -59,12 +59,14 @@ def test_fuse_matches_a_numpy_oracle_jitted_and_not(first_view):
     seen = np.isfinite(want)
     assert seen.any(axis=1).sum() >= 5
     np.testing.assert_array_equal(np.isfinite(np.asarray(h)), seen)
-    np.testing.assert_allclose(np.asarray(h)[seen], want[seen], atol=2e-5)
-    np.testing.assert_allclose(np.asarray(h_e)[seen], want[seen], atol=2e-5)
+    # The pixel kept lies within the key's rounding (0.1 mm) of the farthest.
+    step = footprint._KEY_STEP_M
+    assert np.all(np.asarray(h)[seen] <= want[seen] + 2e-5) and np.all(np.asarray(h)[seen] >= want[seen] - step)
+    np.testing.assert_allclose(np.asarray(h_e)[seen], np.asarray(h)[seen], atol=2e-5)
     # Each kept point reaches its direction's support value; the perceived belief holds the same.
     dirs = footprint.directions()
-    np.testing.assert_allclose(np.einsum("bkj,kj->bk", np.asarray(xy), dirs)[seen], want[seen], atol=2e-5)
-    np.testing.assert_allclose(np.asarray(m.footprint_h)[seen], want[seen], atol=2e-5)
+    np.testing.assert_allclose(np.einsum("bkj,kj->bk", np.asarray(xy), dirs)[seen], np.asarray(h)[seen], atol=2e-5)
+    np.testing.assert_allclose(np.asarray(m.footprint_h)[seen], np.asarray(h)[seen], atol=2e-5)
     # A second fusion of the same frame changes nothing.
     xy2, h2 = footprint.fuse(xy, h, *args[2:])
     np.testing.assert_allclose(np.asarray(h2), np.asarray(h), atol=1e-6)

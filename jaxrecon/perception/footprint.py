@@ -23,10 +23,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrecon.camera import Camera, backproject
+from jaxrecon.camera import Camera, backproject_pixels
 
 #: Number of directions kept per slot.
 N_DIRECTIONS = 32
+#: :func:`fuse` ranks pixels by their projection rounded to this step, metres, over +-_KEY_HALF steps (+-0.41 m
+#: from the grid's origin), with the index of the pixel among those looked at in the key's low _INDEX_BITS bits.
+_KEY_STEP_M = 1e-4
+_KEY_HALF = 1 << 12
+_INDEX_BITS = 17
+#: :func:`fuse` looks at most this many object pixels of a frame (the first in raster order). The paper's
+#: scenes show 1-2 thousand (11 objects: 2,142); a held object in a sensing view about a thousand
+#: (estimated). Pixels past it are left out, which keeps every kept point a surface point.
+MAX_PIXELS = 4096
+assert MAX_PIXELS < 1 << _INDEX_BITS
 
 
 def directions(k: int = N_DIRECTIONS) -> np.ndarray:
@@ -53,24 +63,34 @@ def fuse(xy, h, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.
       the slot's label (pixels of other labels, without a return, or of unused slots change nothing).
     """
     B, K = h.shape
-    pts = backproject(depth_m, camera).reshape(-1, 3)
     lab = seg.reshape(-1)
+    valid = (lab >= 0) & (lab < B) & (depth_m.reshape(-1) > 0)
+    m = min(MAX_PIXELS, lab.shape[0])
+    (pix,) = jnp.nonzero(valid, size=m, fill_value=0)  # the first m object pixels in raster order
+    ok = valid[pix] & (jnp.arange(m) < jnp.count_nonzero(valid))
+    W = depth_m.shape[1]
+    u, v = (pix % W).astype(jnp.float32), (pix // W).astype(jnp.float32)
+    pts = backproject_pixels(u, v, depth_m.reshape(-1)[pix], camera)
     slot_of_label = (
         jnp.full((B + 1,), B, jnp.int32)
         .at[jnp.where(label >= 0, label, B)]
         .set(jnp.arange(B, dtype=jnp.int32), mode="drop")
     )  # label -> slot (B: none)
-    s = jnp.where((lab >= 0) & (lab < B) & (depth_m.reshape(-1) > 0), slot_of_label[jnp.clip(lab, 0, B)], B)
-    T = T_world_grid[jnp.minimum(s, B - 1)]  # (N, 4, 4)
-    local = jnp.einsum("nji,nj->ni", T[:, :3, :3], pts - T[:, :3, 3])  # R^T (p - t): grid frame
-    proj = local[:, :2] @ jnp.asarray(directions(K)).T  # (N, K)
-    best = jax.ops.segment_max(proj, s, num_segments=B + 1)  # (B + 1, K), -inf where empty
-    at_best = proj >= best[s]
-    index = jnp.arange(proj.shape[0], dtype=jnp.int32)[:, None]
-    winner = jax.ops.segment_max(jnp.where(at_best, index, -1), s, num_segments=B + 1)[:B]  # (B, K)
-    new_xy = local[jnp.maximum(winner, 0), :2]  # (B, K, 2)
-    better = best[:B] > h
-    return jnp.where(better[..., None], new_xy, xy), jnp.where(better, best[:B], h)
+    s = jnp.where(ok, slot_of_label[jnp.clip(lab[pix], 0, B)], B)
+    T = T_world_grid[jnp.minimum(s, B - 1)]  # (m, 4, 4)
+    local = jnp.einsum("nji,nj->ni", T[:, :3, :3], pts - T[:, :3, 3])[:, :2]  # R^T (p - t): grid-frame xy
+    proj = local @ jnp.asarray(directions(K)).T  # (m, K)
+    # One segment_max finds each (slot, direction)'s farthest pixel: the key is the projection rounded to
+    # _KEY_STEP_M in its high bits and the pixel index in its low bits. The pixel kept is within _KEY_STEP_M of
+    # the farthest; its point is kept exactly.
+    q = jnp.clip(jnp.round(proj / _KEY_STEP_M), -_KEY_HALF, _KEY_HALF - 1).astype(jnp.int32) + _KEY_HALF
+    key = (q << _INDEX_BITS) | jnp.arange(m, dtype=jnp.int32)[:, None]
+    best = jax.ops.segment_max(key, s, num_segments=B + 1)[:B]  # (B, K); int32 min where no pixel
+    found = best >= 0
+    new_xy = local[best & ((1 << _INDEX_BITS) - 1)]  # (B, K, 2)
+    new_h = jnp.einsum("bkj,kj->bk", new_xy, jnp.asarray(directions(K)))
+    better = found & (new_h > h)
+    return jnp.where(better[..., None], new_xy, xy), jnp.where(better, new_h, h)
 
 
 def shift(xy, h, offset_xy) -> tuple[jax.Array, jax.Array]:
