@@ -5,9 +5,12 @@ it the same way before detaching. The object's top-down projection does not chan
 line sweeps only the columns over the object's own footprint. The paper assumes (section 2, "This Work", and
 its appendix on the ODG) that objects are cylinders or prisms standing on the shelf floor, that they do not
 stack, and that two objects collide iff their top-down projections intersect. Under that assumption no other
-object, seen or hidden, is in those columns, and the vertical lift cannot meet one. The shelf above is checked
-separately (the held volume at the lifted pose, by the held check), and the robot along the whole line
-(against everything).
+object, seen or hidden, is in those columns, and the vertical lift cannot meet one. The line's two ends are
+checked besides, and for an object taller than the lift they cover every pose between them. At a pick, the
+lifted volume is the first position of the extraction sweep (``primitives.extraction_problem``); at a new
+placement, the rest pose is checked by ``primitives.rest_problem`` and the lifted pose by the held check. The
+shelf above is checked by the held check at the lifted pose, and the robot along the whole line (against
+everything).
 
 What the planner can check is that the assumption is consistent with what was seen: the observed footprints
 (:mod:`jaxrecon.perception.footprint`: convex hulls of back-projected surface points, each inside its object's
