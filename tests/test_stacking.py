@@ -1,7 +1,7 @@
 """The lift check (jaxrecon.planning.stacking): the 2D hull against a support-function oracle, polygon overlap
 against a sampling oracle, the observed footprint against the true box, and the check's refusal exactly when
-another object's observed footprint overlaps the lifted one's (not when unseen volume lies over it, nor beside
-it)."""
+another object's observed footprint overlaps the lifted one's (not beside it), or another object's volume lies
+over the lifted columns."""
 
 from __future__ import annotations
 
@@ -95,13 +95,14 @@ def test_the_observed_footprint_lies_in_the_true_one(belief):
 
 
 def _with_footprint(b, shift_m=(0.0, 0.0)):
-    """``b`` with a free slot observing nothing but object 0's footprint moved by ``shift_m`` (world xy); and
-    that slot."""
+    """``b`` with a free slot observed empty everywhere (no volume) but given object 0's footprint moved by
+    ``shift_m`` (world xy); and that slot."""
     k = int(np.flatnonzero(np.asarray(b.models.label) < 0)[0])
     m = b.models
     T = m.T_world_grid[0].at[:2, 3].add(jnp.asarray(shift_m, jnp.float32))
     models = dataclasses.replace(
         m,
+        weight=m.weight.at[k].set(1.0),
         label=m.label.at[k].set(k),
         T_world_grid=m.T_world_grid.at[k].set(T),
         footprint_xy=m.footprint_xy.at[k].set(m.footprint_xy[0]),
@@ -120,9 +121,9 @@ def test_the_lift_check_refuses_overlapping_observed_footprints(belief):
     assert lift_sweep_problem(_with_footprint(belief, (0.0, width + 0.005))[0], 0, 0.02) == ""
 
 
-def test_unseen_volume_over_the_footprint_is_no_refusal(belief):
-    """A slot with object 0's grid and nothing observed: its plausible volume fills object 0's columns, which
-    the no-stacking assumption says hold no other object."""
+def test_unseen_volume_over_the_top_is_refused(belief):
+    """A slot with object 0's grid and nothing observed: its plausible volume fills object 0's columns, and the
+    conservative check of the swept space refuses the lift (the no-stacking assumption alone would allow it)."""
     k = int(np.flatnonzero(np.asarray(belief.models.label) < 0)[0])
     m = belief.models
     models = dataclasses.replace(
@@ -130,7 +131,31 @@ def test_unseen_volume_over_the_footprint_is_no_refusal(belief):
     )
     b = dataclasses.replace(belief, models=models)
     assert np.asarray(volumes.plausible_volumes(b))[k].any()
-    assert lift_sweep_problem(b, 0, 0.02) == ""
+    assert f"the voxels swept by the lift of object 0 meet objects [{k}]" in lift_sweep_problem(b, 0, 0.02)
+
+
+def test_an_object_observed_over_the_top_is_refused(belief):
+    """Another slot given object 0's grid, observed empty but for a surface two voxels over each of object 0's
+    observed columns' tops (no footprint): the lift meets it."""
+    opt = np.asarray(volumes.optimistic(belief.models))[0]
+    top = np.zeros_like(opt)
+    top[:, :, :-1] = opt[:, :, :-1] & ~opt[:, :, 1:]  # each observed column's top voxel
+    above = np.zeros_like(opt)
+    above[:, :, 2:] = top[:, :, :-2]  # two voxels over it (within the 2 cm lift of 6 mm voxels)
+    assert above.sum() > 0
+    k = int(np.flatnonzero(np.asarray(belief.models.label) < 0)[0])
+    m = belief.models
+    tsdf, weight = np.array(m.tsdf), np.array(m.weight)
+    tsdf[k], weight[k] = 1.0, 1.0  # observed empty ...
+    tsdf[k][above] = -0.5  # ... but for a surface over object 0
+    models = dataclasses.replace(
+        m,
+        tsdf=jnp.asarray(tsdf),
+        weight=jnp.asarray(weight),
+        label=m.label.at[k].set(k),
+        T_world_grid=m.T_world_grid.at[k].set(m.T_world_grid[0]),
+    )
+    assert f"meet objects [{k}]" in lift_sweep_problem(dataclasses.replace(belief, models=models), 0, 0.02)
 
 
 def test_a_tilted_grid_is_refused(belief):

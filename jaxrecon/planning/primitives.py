@@ -14,9 +14,9 @@ never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is 
 * The 2 cm vertical lift after attaching (and the matching lowering before detaching) cannot be checked with
   the held-object checker: at rest the held volume's bottom voxels straddle the floor. It is checked instead
   by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
-  pose by the held check (the shelf), and (c) the paper's no-stacking assumption: the line keeps the object's
-  top-down projection, whose columns hold no other object; :func:`stacking.lift_sweep_problem` refuses when
-  what was seen contradicts it (:mod:`jaxrecon.planning.stacking`).
+  pose by the held check (the shelf), and (c) :func:`stacking.lift_sweep_problem`: observed footprints must not
+  overlap (objects do not stack), and the space over the observed top must be known free of other objects'
+  volumes and of unseen space (:mod:`jaxrecon.planning.stacking`).
 * Held-volume exemption along the lift and the extraction (and their reverses when putting back): the space the
   held volume sweeps on these two lines is checked before anything moves, cube by cube, against every other
   object's volume and never-observed-free space outside the held object's own rest volume

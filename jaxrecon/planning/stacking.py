@@ -12,24 +12,27 @@ placement, the rest pose is checked by ``primitives.rest_problem`` and the lifte
 shelf above is checked by the held check at the lifted pose, and the robot along the whole line (against
 everything).
 
-What the planner can check is that the assumption is consistent with what was seen: the observed footprints
+The planner checks the assumption against what was seen: the observed footprints
 (:mod:`jaxrecon.perception.footprint`: convex hulls of back-projected surface points, each inside its object's
-true top-down projection) of the lifted object and of every other object must not overlap
-(:func:`lift_sweep_problem`).
-
-A check of the lifted voxels against the other objects' *plausible* volumes (the space each might still fill)
-cannot tell a stacked object from its own over-approximation, and this module does not make one. Partly seen
-objects' plausible volumes take in the occluded interior of their neighbours, and the voxel cubes of an
-object's columns reach up to a voxel past its true faces. Such a check refused lifts of objects that
-stood clear of every neighbour by centimetres (5-2-9: a box 1.7 cm from its nearest neighbours).
+true top-down projection) of the lifted object and of every other object must not overlap. It also keeps the
+conservative check of the swept space itself (:func:`lift_sweep_problem`): the voxel cubes over the observed
+columns' tops must meet no other object's plausible volume and no never-observed-free space. That check
+refuses some lifts the assumption makes safe (partly seen neighbours' plausible volumes take in the occluded
+band around every surface, and the cubes reach up to a voxel past the true faces; 5-2-9: a box 1.7 cm from its
+nearest neighbours), but it checks the held object's motion against the belief, which safety asks of every
+motion.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from jaxrecon.perception import footprint as observed
+from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
+from jaxrecon.planning import primitives
 from jaxrecon.polygons import convex_hull_2d, convex_polygons_overlap
 
 #: Observed footprints may overlap by this much before the check calls it stacking, metres (the kept points
@@ -45,24 +48,47 @@ def footprint(belief: Belief, slot: int) -> np.ndarray:
 
 
 def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
-    """Why lifting (or lowering) ``slot`` at its belief pose by ``lift_m`` straight along world z is not
-    covered by the no-stacking assumption (see the module docs), or "".
+    """Why lifting (or lowering) ``slot`` at its belief pose by ``lift_m`` straight along world z would move it
+    into unsafe space, or "".
 
-    Refused when the grid is not upright (the line would change the top-down projection), when the object has
-    no observed footprint, or when another object's observed footprint overlaps its own (by more than
-    ``OVERLAP_TOL_M``): what was seen contradicts the assumption.
+    Refused when the grid is not upright (the line would change the top-down projection), when another object's
+    observed footprint overlaps this one's (by more than ``OVERLAP_TOL_M``: what was seen contradicts the
+    no-stacking assumption), or when the space the lift sweeps above the object is not known free: over every
+    grid column of the observed (optimistic) volume, the voxels from the column's top up by ``lift_m``, as
+    whole cubes (their 8 corners), must not overlap any other object's plausible volume (looked up in its own
+    grid, as ``primitives.extraction_problem`` does) nor never-observed-free workspace voxels other than this
+    object's own volume.
     """
-    del lift_m  # the assumption holds for any height; the shelf above is the held check's
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
         return "the grid is not upright"
     mine = footprint(belief, slot)
-    if len(mine) < 3:
-        return "no observed footprint"
     over = []
     for j in np.flatnonzero(np.asarray(belief.models.label) >= 0):
-        if j != slot and convex_polygons_overlap(mine, footprint(belief, int(j)), OVERLAP_TOL_M):
+        if j != slot and len(mine) >= 3 and convex_polygons_overlap(mine, footprint(belief, int(j)), OVERLAP_TOL_M):
             over.append(int(j))
     if over:
         return f"the observed footprints of objects {over} overlap that of object {slot} (objects do not stack)"
+    opt = np.asarray(volumes.optimistic(belief.models))[slot]
+    g = belief.models.grid
+    top = np.where(opt.any(axis=2), opt.shape[2] - 1 - np.argmax(opt[:, :, ::-1], axis=2), -1)
+    n = math.ceil(lift_m / g.voxel_m) + 1
+    cols = np.argwhere(top >= 0)
+    if len(cols) == 0:
+        return "no observed volume"
+    ext = np.concatenate([np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)])
+    local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
+    pts = local @ T[:3, :3].T + T[:3, 3]
+    vols = volumes.plausible_volumes(belief)
+    active = np.flatnonzero(np.asarray(belief.models.label) >= 0)
+    half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
+    corners = pts[:, None, :] + half * signs[None]
+    hit = [int(j) for j in active if j != slot and primitives._meets(belief, int(j), vols[j], corners)]
+    if hit:
+        return f"the voxels swept by the lift of object {slot} meet objects {hit}"
+    net = np.asarray(belief.net_occluded) & ~primitives.workspace_cons(belief, exact=False)[slot]
+    hidden = primitives._ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+    if hidden.any():
+        return f"{int(hidden.sum())} of {len(pts)} voxels swept by the lift meet never-observed-free space"
     return ""
