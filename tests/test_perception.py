@@ -511,6 +511,7 @@ def _plausible_volumes_reference(belief) -> np.ndarray:
     active = np.asarray(belief.models.label) >= 0
     for s in np.flatnonzero(active & (codes < order.REVEALED)):
         volumes._minus_observed_others(belief, cons, int(s))  # computes _claimed(models) itself
+    volumes.convexity_cut(belief, cons)
     return cons
 
 

@@ -157,8 +157,9 @@ def test_the_vision_cone_is_the_space_on_lines_of_sight_to_seen_voxels():
 
 def test_the_tool_corridor_is_the_voxels_near_the_tools_lines():
     """Against brute force: a voxel cube is in the corridor iff it comes within the radius of the tcp's lines
-    (along x from in front of the shelf to the face point, at heights from the face's up to the lift's)."""
-    from jaxrecon.planning.rearrange import tool_corridor
+    (along x from in front of the shelf to the face point, at heights from the face's up to the lift's) and
+    reaches less than ``TOOL_BEHIND_M`` behind the face's plane."""
+    from jaxrecon.planning.rearrange import TOOL_BEHIND_M, tool_corridor
 
     grid = VoxelGrid((0.0, -0.1, 0.0), 0.01, (20, 20, 15))
     face, lift, radius = np.array([0.123, 0.004, 0.061]), 0.02, 0.025
@@ -168,9 +169,12 @@ def test_the_tool_corridor_is_the_voxels_near_the_tools_lines():
     c = grid.centres_np().reshape(-1, 3)
     gap = np.maximum(np.abs(c[:, None] - pts[None]) - grid.voxel_m / 2, 0)
     true = np.sqrt((gap**2).sum(-1)).min(1).reshape(grid.shape)
-    sure = np.abs(true - radius) > 1e-3  # away from the boundary (the brute force samples the lines)
-    assert got[sure].sum() > 50 and np.array_equal(got[sure], true[sure] < radius)
-    assert not got[face[0] + radius + 0.005 <= grid.centres_np()[..., 0]].any()  # nothing a radius behind the face
+    behind = (c[:, 0] - grid.voxel_m / 2 - face[0]).reshape(grid.shape)  # how far the cube reaches past the face
+    sure = (np.abs(true - radius) > 1e-3) & (np.abs(behind - TOOL_BEHIND_M) > 1e-3)  # the brute force samples
+    want = (true < radius) & (behind < TOOL_BEHIND_M)
+    assert got[sure].sum() > 50 and np.array_equal(got[sure], want[sure])
+    assert (want & (behind > 0)).any()  # the cubes just behind the face's plane are in it
+    assert not got[face[0] + TOOL_BEHIND_M + 0.005 <= grid.centres_np()[..., 0]].any()  # nothing farther behind
 
 
 def test_reveal_moves_the_reconstructed_objects_in_front_of_a_partly_seen_one(paper):

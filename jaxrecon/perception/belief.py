@@ -13,8 +13,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxrecon.env import ShelfGeometry
-from jaxrecon.perception import occlusion, order, tsdf
+from jaxrecon.env import CameraInfo, ShelfGeometry
+from jaxrecon.perception import convexity, occlusion, order, tsdf
 from jaxrecon.perception.grid import VoxelGrid
 
 
@@ -34,6 +34,12 @@ class PerceptionConfig:
       front_margin_m: a new object's grid starts this far in front of (and keeps this margin ahead
         of) its nearest visible point along +x, metres; room for a front part still hidden.
       side_margin_m: margin kept between an object's visible points and its grid's other faces, metres.
+      free_lateral_m: a voxel centre labelled observed free lies within this distance of a point its pixel's
+        line of sight saw free, metres (:func:`convexity.lateral_slack_m`: half a pixel's diagonal at the
+        workspace's farthest camera z). The convexity cut (:mod:`convexity`) rests on it; :func:`perceive`
+        refuses a frame whose camera's pixels are coarser. The default, 1 cm, covers pixels up to 1.4 cm wide
+        there; ``for_shelf(..., camera=)`` computes it for a camera (5.2 mm for the paper's 320 x 320, 90 degree
+        camera).
     """
 
     workspace: VoxelGrid
@@ -46,14 +52,22 @@ class PerceptionConfig:
     floor_z_m: float = 0.0
     front_margin_m: float = 0.05
     side_margin_m: float = 0.012
+    free_lateral_m: float = 0.01
 
     @staticmethod
-    def for_shelf(shelf: ShelfGeometry, voxel_m: float = 0.01, **overrides) -> "PerceptionConfig":
-        """The default configuration for a shelf: a workspace grid of ``voxel_m`` voxels over its interior."""
+    def for_shelf(
+        shelf: ShelfGeometry, voxel_m: float = 0.01, camera: CameraInfo | None = None, **overrides
+    ) -> "PerceptionConfig":
+        """The default configuration for a shelf: a workspace grid of ``voxel_m`` voxels over its interior;
+        with ``camera``, the free labels' lateral slack of that camera (else the default, 1 cm)."""
         workspace = VoxelGrid.covering(shelf.interior_low, shelf.interior_high, voxel_m)
         settings = dict(
             free_margin_m=occlusion.default_free_margin_m(workspace), floor_z_m=float(shelf.interior_low[2])
         )
+        if camera is not None:
+            settings["free_lateral_m"] = convexity.lateral_slack_m(
+                camera.intrinsics, camera.T_world_cam, workspace.origin_m, workspace.high_m
+            )
         settings.update(overrides)
         return PerceptionConfig(workspace=workspace, **settings)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from jaxrecon.camera import Camera, backproject, check_images
 from jaxrecon.env import Observation, ShapeError
-from jaxrecon.perception import footprint, occlusion, order, tsdf
+from jaxrecon.perception import convexity, footprint, occlusion, order, tsdf
 from jaxrecon.perception.belief import Belief, PerceptionConfig
 
 #: Visible bounds are taken from every BOUNDS_STRIDE-th pixel along each image axis (a 4x cheaper
@@ -201,6 +201,11 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
     )
 
 
+class CoarseCameraError(ValueError):
+    """A frame's camera labels free space more loosely than the belief assumes
+    (``PerceptionConfig.free_lateral_m``)."""
+
+
 def perceive(belief: Belief, obs: Observation, T_world_grid_held=None) -> Belief:
     """Fuse an observation into the belief, validating it outside jit.
 
@@ -214,9 +219,19 @@ def perceive(belief: Belief, obs: Observation, T_world_grid_held=None) -> Belief
     Raises:
       ShapeError: bad images (shape, dtype, NaN or negative depth, size not matching the camera),
         labels beyond ``n_max``, or a missing or malformed held pose.
+      CoarseCameraError: the camera's pixels are coarser than ``belief.config.free_lateral_m`` assumes (build
+        the configuration with ``PerceptionConfig.for_shelf(shelf, camera=obs.camera)``).
     """
     camera = Camera.from_info(obs.camera)
     depth, seg = check_images(obs.depth_m, obs.seg, camera)
+    ws = belief.config.workspace
+    slack = convexity.lateral_slack_m(obs.camera.intrinsics, obs.camera.T_world_cam, ws.origin_m, ws.high_m)
+    if slack > belief.config.free_lateral_m + 1e-9:
+        raise CoarseCameraError(
+            f"camera: a free label may lie {slack * 1e3:.1f} mm from what its pixel saw, more than the belief's "
+            f"free_lateral_m = {belief.config.free_lateral_m * 1e3:.1f} mm; build the configuration with "
+            "PerceptionConfig.for_shelf(shelf, camera=obs.camera)"
+        )
     n_max = belief.config.n_max
     if seg.size and seg.max() >= n_max:
         raise ShapeError(f"seg: label {int(seg.max())} >= n_max = {n_max} object slots")

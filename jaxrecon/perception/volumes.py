@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrecon.perception import order
+from jaxrecon.perception import convexity, order
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.tsdf import ObjectModels
@@ -404,7 +404,26 @@ def _plausible_volumes(belief: Belief) -> np.ndarray:
             claimed = _claimed(belief.models, evidence)
         if claimed is not None:
             _minus_observed_others(belief, cons, int(s), claimed)
+    convexity_cut(belief, cons)
     return cons
+
+
+def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
+    """Clear (in place) from ``cons`` (n_max, X, Y, Z) the grid columns that their object cannot reach
+    (:func:`convexity.excluded_columns`; ASSUMPTION: upright convex objects on the floor that do not stack, the
+    paper's), for never-moved, unreconstructed slots (a reconstructed object has no unseen part left to cut)."""
+    active = np.asarray(belief.models.label) >= 0
+    codes = np.asarray(order.status_codes(belief.status))
+    todo = active & ~np.asarray(belief.moved) & (codes < order.RECONSTRUCTED)  # reconstructed: nothing unseen
+    todo = [int(s) for s in np.flatnonzero(todo) if cons[s].any()]
+    if not todo:
+        return
+    cfg = belief.config
+    free_xyz = cfg.workspace.centres_np()[~np.asarray(belief.net_occluded)]
+    for s in todo:
+        cols = cons[s].any(axis=2)
+        cut = convexity.excluded_columns(belief.models, s, free_xyz, cfg.free_lateral_m, cfg.trunc_m, cols)
+        cons[s] &= ~cut[:, :, None]
 
 
 #: Grid voxels behind a row's first surface evidence that :func:`_claimed` gives to its object: with a one-voxel

@@ -245,7 +245,7 @@ def pick(
     lift, why = ctx.checked(chain.lift, "lift")
     if lift is None:
         return None, why
-    why = lift_sweep_problem(b, i, cfg.lift_m)
+    why = lift_sweep_problem(b_held, i, cfg.lift_m)  # the held volume, as the attach will carry it
     if why:
         return None, f"lift: {why}"
     why = ctx.execute(approach, f"approach {i}", events=[event(len(approach) - 1, "attach", i)])

@@ -119,7 +119,7 @@ class Planner:
         robot = env.robot
         kin = RobotKinematics(robot)
         checker = BeliefCollisionChecker(robot, env.shelf, floor_band_m=config.get("floor_band_m", 0.01))
-        b = init_belief(PerceptionConfig.for_shelf(env.shelf)) if belief is None else belief
+        b = init_belief(PerceptionConfig.for_shelf(env.shelf, camera=env.camera)) if belief is None else belief
         ctx = Planner(env, kin, checker, MotionPlanner(robot, checker, kin), b, np.random.default_rng(seed),
                       jax.random.key(seed), **config)  # fmt: skip
         if belief is None:

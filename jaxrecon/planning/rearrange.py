@@ -61,6 +61,9 @@ class RearrangeConfig(GraspConfig):
 #: Radius (metres) of the tool's corridor kept clear for a pick: the suction cup's radius (12.5 mm) plus the
 #: checker's margin (5 mm), half its sample spacing (2.5 mm) and 5 mm of the distance bound's slack.
 TOOL_CORRIDOR_M = 0.025
+#: How far behind the face point's plane (along +x) the corridor reaches, metres: the tool stops at the face and
+#: never passes that plane; the checker's 5 mm margin plus 5 mm of the distance bound's slack.
+TOOL_BEHIND_M = 0.01
 
 
 def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0.02,
@@ -94,18 +97,21 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
     return sweep, cone
 
 
-def tool_corridor(centres_m: np.ndarray, voxel_m: float, face_m, lift_m: float, radius_m: float) -> np.ndarray:
+def tool_corridor(
+    centres_m: np.ndarray, voxel_m: float, face_m, lift_m: float, radius_m: float, behind_m: float = TOOL_BEHIND_M
+) -> np.ndarray:
     """(X, Y, Z) bool: the voxels (centres ``centres_m`` (X, Y, Z, 3), world metres, cubes of side ``voxel_m``)
     whose cube comes within ``radius_m`` of the tool's axis on a pick of the face point ``face_m`` (3,): the
     tcp's straight lines along x from the opening side (any x in front of the face) to the face, at the face's
-    height up to ``lift_m`` above it (the approach, the lift and the extraction)."""
+    height up to ``lift_m`` above it (the approach, the lift and the extraction), and reaches less than
+    ``behind_m`` behind the face's plane (x = the face point's): the tool's cup stops at the face."""
     c = np.asarray(centres_m, np.float64)
     h = voxel_m / 2
     x0, y0, z0 = (float(v) for v in face_m)
     gx = np.maximum(c[..., 0] - h - x0, 0.0)  # in front of the face: no gap along x
     gy = np.maximum(np.abs(c[..., 1] - y0) - h, 0.0)
     gz = np.maximum(np.maximum(z0 - (c[..., 2] + h), (c[..., 2] - h) - (z0 + lift_m)), 0.0)
-    return gx**2 + gy**2 + gz**2 < radius_m**2
+    return (gx**2 + gy**2 + gz**2 < radius_m**2) & (gx < behind_m)
 
 
 def _slot_in_workspace(belief: Belief, masks, i: int) -> np.ndarray:

@@ -15,12 +15,11 @@ everything).
 The planner checks the assumption against what was seen: the observed footprints
 (:mod:`jaxrecon.perception.footprint`: convex hulls of back-projected surface points, each inside its object's
 true top-down projection) of the lifted object and of every other object must not overlap. It also keeps the
-conservative check of the swept space itself (:func:`lift_sweep_problem`): the voxel cubes over the observed
-columns' tops must meet no other object's plausible volume and no never-observed-free space. That check
-refuses some lifts the assumption makes safe (partly seen neighbours' plausible volumes take in the occluded
-band around every surface, and the cubes reach up to a voxel past the true faces; 5-2-9: a box 1.7 cm from its
-nearest neighbours), but it checks the held object's motion against the belief, which safety asks of every
-motion.
+conservative check of the swept space itself (:func:`lift_sweep_problem`): the voxel cubes over the held
+(plausible) volume's columns' tops must meet no other object's plausible volume and no never-observed-free
+space. That check refuses some lifts the assumption makes safe (partly seen neighbours' plausible volumes take in
+the occluded band around their surfaces), but it checks the held object's motion against the belief, which
+safety asks of every motion.
 """
 
 from __future__ import annotations
@@ -53,11 +52,13 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
 
     Refused when the grid is not upright (the line would change the top-down projection), when another object's
     observed footprint overlaps this one's (by more than ``OVERLAP_TOL_M``: what was seen contradicts the
-    no-stacking assumption), or when the space the lift sweeps above the object is not known free: over every
-    grid column of the observed (optimistic) volume, the voxels from the column's top up by ``lift_m``, as
-    whole cubes (their 8 corners), must not overlap any other object's plausible volume (looked up in its own
-    grid, as ``primitives.extraction_problem`` does) nor never-observed-free workspace voxels other than this
-    object's own volume.
+    no-stacking assumption), or when the space the lift sweeps above the object's volume is not known free:
+    over every grid column of the object's plausible volume (:func:`volumes.plausible_volumes`, the held volume
+    the checker carries: pass the belief with the grasp-time cuts), the voxels from the column's top up by
+    ``lift_m`` (whole voxels, rounded up), as whole cubes (their 8 corners), must not overlap any other object's
+    plausible volume (looked up in its own grid, as ``primitives.extraction_problem`` does) nor never-observed-free
+    workspace voxels other than this object's own volume. The volume lifted covers the object, so these cubes
+    cover all the space it moves into.
     """
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
@@ -69,17 +70,18 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
             over.append(int(j))
     if over:
         return f"the observed footprints of objects {over} overlap that of object {slot} (objects do not stack)"
-    opt = np.asarray(volumes.optimistic(belief.models))[slot]
+    vols = volumes.plausible_volumes(belief)
+    held = vols[slot] | np.asarray(volumes.optimistic(belief.models))[slot]
     g = belief.models.grid
-    top = np.where(opt.any(axis=2), opt.shape[2] - 1 - np.argmax(opt[:, :, ::-1], axis=2), -1)
-    n = math.ceil(lift_m / g.voxel_m) + 1
-    cols = np.argwhere(top >= 0)
+    top = np.where(held.any(axis=2), held.shape[2] - 1 - np.argmax(held[:, :, ::-1], axis=2), -1)
+    seen = np.asarray(volumes.optimistic(belief.models))[slot].any(axis=2)
+    n = math.ceil(lift_m / g.voxel_m - 1e-9)
+    cols = np.argwhere((top >= 0) & seen)
     if len(cols) == 0:
         return "no observed volume"
     ext = np.concatenate([np.c_[cols, top[cols[:, 0], cols[:, 1]] + k] for k in range(1, n + 1)])
     local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
     pts = local @ T[:3, :3].T + T[:3, 3]
-    vols = volumes.plausible_volumes(belief)
     active = np.flatnonzero(np.asarray(belief.models.label) >= 0)
     half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
     signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T

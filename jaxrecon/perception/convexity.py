@@ -1,0 +1,237 @@
+"""The convexity cut: where an object's top-down projection cannot reach, given what was seen.
+
+ASSUMPTION (the paper's, section 2 and its appendix on the ODG): objects are upright cylinders or prisms
+standing on the shelf floor, they do not stack, and two objects collide iff their top-down projections
+intersect. Then an object's top-down projection ``F`` is convex, and every column over ``F`` is the object's
+from the floor up to its top. What the belief has seen constrains ``F``:
+
+* ``F`` contains the object's observed footprint ``H`` (:mod:`jaxrecon.perception.footprint`: the convex hull of
+  back-projected surface points of the object);
+* ``F`` holds no point observed free below the object's top (a free point in a column over ``F`` would lie in
+  the object), and no point of another object's observed footprint (the projections do not overlap).
+
+So if a disk ``D`` known to hold a point outside ``F`` lies inside ``conv(H + {p})``, then ``p`` is not in ``F``
+(``conv(H + {p})`` would lie in ``F``). A workspace voxel centre labelled observed free is within
+``PerceptionConfig.free_lateral_m`` of a point its pixel's line of sight saw free (the voxel is labelled at
+the nearest pixel), so the disk of that radius about it is such a ``D``; another object's footprint point is one
+with a radius of float rounding. The set of ``p`` with ``D`` inside ``conv(H + {p})`` is convex (an intersection
+of cones, one per point of ``D``), so a grid column whose four corners all lie in it for one ``D`` holds no part
+of the object, at any height. :func:`excluded_columns` finds those columns; ``volumes.plausible_volumes`` clears
+them from the volumes of objects that were never moved (the free labels of the workspace are from every frame
+since the start, so they bound an object only where it has always stood).
+
+:func:`disk_in_apex_hull` is the kernel, for many apexes and disks at once (jitted, fixed shapes);
+:func:`excluded_columns` gathers its inputs from a belief (numpy).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrecon.perception import footprint as observed
+from jaxrecon.perception.tsdf import ObjectModels
+from jaxrecon.polygons import convex_hull_2d
+
+#: Radius of the disk about another object's footprint point, metres (the points are float32 back-projections).
+POINT_RADIUS_M = 1e-4
+#: Margin of every containment test, metres (on the side of keeping a column).
+EPS_M = 1e-7
+
+
+@jax.jit
+def disk_in_apex_hull(normals, offsets, vertices, apex_xy, centre_xy, radius_m) -> jax.Array:
+    """Whether each disk lies inside the convex hull of a polygon and each apex.
+
+    Args:
+      normals: (K, 2) unit outward edge normals of a convex polygon ``H``; padded rows are (0, 0).
+      offsets: (K,) ``H``'s support value along each normal (a vertex's dot product); padded rows +inf.
+      vertices: (K, 2) ``H``'s vertices (at least 2 distinct; padded rows repeat one).
+      apex_xy: (N, 2) apexes ``p``; centre_xy: (M, 2) disk centres; radius_m: (M,) disk radii (metres).
+
+    Returns:
+      (N, M) bool: the disk ``m`` lies inside ``conv(H + {p_n})`` with ``EPS_M`` to spare; False for an apex on
+      or inside ``H`` (the hull is then ``H``, which holds no disk in use). Exact: the constraints are the
+      support inequalities along every edge normal of ``H`` and the two tangent lines from the apex, which
+      include every edge normal of the hull.
+    """
+    s = apex_xy @ normals.T  # (N, K) the apex along each normal
+    support = jnp.maximum(offsets[None], s)  # the hull's support along H's normals
+    outside = jnp.any(s > offsets[None] + EPS_M, axis=1)  # (N,)
+    q = centre_xy @ normals.T + radius_m[:, None]  # (M, K) the disks' support along H's normals
+    inside = jnp.ones((apex_xy.shape[0], centre_xy.shape[0]), bool)
+    for k in range(normals.shape[0]):
+        inside &= q[None, :, k] <= support[:, None, k] - EPS_M
+    # The two tangent lines from the apex: the vertices at the extreme angles seen from it, about the direction
+    # to the vertices' mean (inside H, so every vertex is within a half-turn of it for an apex outside H).
+    mid = jnp.mean(vertices, axis=0)
+    d0 = mid[None] - apex_xy  # (N, 2)
+    dv = vertices[None] - apex_xy[:, None]  # (N, K, 2)
+    cross = d0[:, None, 0] * dv[..., 1] - d0[:, None, 1] * dv[..., 0]
+    dot = d0[:, None, 0] * dv[..., 0] + d0[:, None, 1] * dv[..., 1]
+    ang = jnp.arctan2(cross, dot)
+    for pick, sign in ((jnp.argmax(ang, axis=1), 1.0), (jnp.argmin(ang, axis=1), -1.0)):
+        d = vertices[pick] - apex_xy  # (N, 2) along the tangent line
+        n = sign * jnp.stack([-d[:, 1], d[:, 0]], axis=1)  # outward: left of d for the ccw-most vertex
+        n = n / jnp.maximum(jnp.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        line = jnp.sum(n * apex_xy, axis=1)  # (N,)
+        inside &= (centre_xy @ n.T).T + radius_m[None] <= line[:, None] - EPS_M
+    return inside & outside[:, None]
+
+
+def hull_constraints(hull: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(normals (k, 2), offsets (k,), vertices (k, 2)) of a counter-clockwise convex polygon (2 to k vertices; 2:
+    a segment, with both sides' normals), padded to ``k`` rows as :func:`disk_in_apex_hull` takes them."""
+    hull = np.asarray(hull, np.float64).reshape(-1, 2)
+    n_v = len(hull)
+    if not 2 <= n_v <= k:
+        raise ValueError(f"hull: expected 2 to {k} vertices, got {n_v}")
+    edge = np.roll(hull, -1, axis=0) - hull
+    length = np.linalg.norm(edge, axis=1)
+    if np.any(length <= 0):
+        raise ValueError("hull: repeated vertex")
+    normals = np.zeros((k, 2))
+    normals[:n_v] = np.stack([edge[:, 1], -edge[:, 0]], axis=1) / length[:, None]  # right of a ccw edge
+    offsets = np.full(k, np.inf)
+    offsets[:n_v] = np.sum(normals[:n_v] * hull, axis=1)
+    vertices = np.concatenate([hull, np.repeat(hull[:1], k - n_v, axis=0)])
+    return normals, offsets, vertices
+
+
+def _bucket(n: int) -> int:
+    """The padded size for ``n`` disks or apexes (powers of two from 64: few compilations)."""
+    return max(64, 1 << max(0, n - 1).bit_length())
+
+
+def excluded_columns(
+    models: ObjectModels,
+    slot: int,
+    free_xyz: np.ndarray,
+    free_lateral_m: float,
+    trunc_m: float,
+    columns: np.ndarray | None = None,
+) -> np.ndarray:
+    """(X, Y) bool: the columns of ``slot``'s grid that hold no part of its object (module docs), for an upright
+    grid of a slot that never moved; all False when nothing can be said (fewer than 2 footprint points, no
+    observed voxel, a tilted grid).
+
+    Args:
+      models: the object models (footprints, grid poses, TSDFs).
+      slot: the slot.
+      free_xyz: (F, 3) world centres of the workspace voxels observed free (in any frame), metres.
+      free_lateral_m: the free labels' lateral slack (``PerceptionConfig.free_lateral_m``), metres.
+      trunc_m: the TSDF truncation distance, metres.
+      columns: optional (X, Y) bool, the only columns to look at (e.g. those with volume left); others False.
+
+    The object's top is at least its highest optimistic voxel centre less ``2 * trunc_m + free_lateral_m``: such
+    a voxel lies within the truncation (along camera z, at most 1.74 times that along a ray of a 90 degree field
+    of view) behind a surface point of the object seen at its pixel. Free centres below that less
+    ``free_lateral_m`` count.
+    """
+    g = models.grid
+    X, Y = g.shape[0], g.shape[1]
+    none = np.zeros((X, Y), bool)
+    T = np.asarray(models.T_world_grid[slot], np.float64)
+    if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-6):
+        return none
+    hull = convex_hull_2d(observed.points_world(models, slot))
+    if len(hull) < 2:
+        return none
+    opt = np.asarray((models.weight[slot] > 0) & (models.tsdf[slot] <= 0))
+    if not opt.any():
+        return none
+    top_z = T[2, 3] + g.origin_m[2] + (np.flatnonzero(opt.any(axis=(0, 1))).max() + 0.5) * g.voxel_m
+    z_max = top_z - 2 * trunc_m - 2 * free_lateral_m
+    # The grid's corners in the world, and its xy box (disks outside it cannot lie in a hull of its points).
+    cx = g.origin_m[0] + np.arange(X + 1) * g.voxel_m
+    cy = g.origin_m[1] + np.arange(Y + 1) * g.voxel_m
+    local = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
+    corners = local @ T[:2, :2].T + T[:2, 3]
+    lo, hi = corners.min(axis=0) - free_lateral_m, corners.max(axis=0) + free_lateral_m
+    free = np.asarray(free_xyz, np.float64).reshape(-1, 3)
+    free = free[(free[:, 2] <= z_max) & np.all((free[:, :2] >= lo) & (free[:, :2] <= hi), axis=1)]
+    disks = [np.unique(free[:, :2], axis=0)]
+    radii = [np.full(len(disks[0]), free_lateral_m)]
+    for k in np.flatnonzero(np.asarray(models.label) >= 0):
+        Tk = np.asarray(models.T_world_grid[k], np.float64)
+        if k != slot and np.allclose(Tk[:3, 2], [0, 0, 1], atol=1e-6):
+            pts = observed.points_world(models, int(k))
+            pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+            disks.append(pts)
+            radii.append(np.full(len(pts), POINT_RADIUS_M))
+    out = _inside_others(models, slot, hull, corners.reshape(X + 1, Y + 1, 2))
+    centres, radius = np.concatenate(disks), np.concatenate(radii)
+    if len(centres) == 0:
+        return out
+    m = _bucket(len(centres))
+    pad = m - len(centres)
+    centres = np.concatenate([centres, np.repeat(centres[:1], pad, axis=0)])
+    radius = np.concatenate([radius, np.full(pad, np.inf)])  # an infinite disk lies in no hull
+    # Only the corners of the columns asked for (padded to a bucket: few compilations).
+    want = np.ones((X, Y), bool) if columns is None else np.asarray(columns, bool)
+    used = np.zeros((X + 1, Y + 1), bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            used[dx : X + dx, dy : Y + dy] |= want
+    flat = np.flatnonzero(used.reshape(-1))
+    if len(flat) == 0:
+        return out & want
+    apex = corners[np.concatenate([flat, np.repeat(flat[:1], _bucket(len(flat)) - len(flat))])]
+    normals, offsets, vertices = hull_constraints(hull, observed.N_DIRECTIONS)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    got = np.asarray(disk_in_apex_hull(f32(normals), f32(offsets), f32(vertices), f32(apex), f32(centres), f32(radius)))
+    inside = np.zeros(((X + 1) * (Y + 1), m), bool)
+    inside[flat] = got[: len(flat)]
+    inside = inside.reshape(X + 1, Y + 1, m)
+    return want & (out | np.any(inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:], axis=-1))
+
+
+#: The scales ``s`` of :func:`_inside_others`' regions ``(1 + s) K - s H``.
+SCALES = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
+
+
+def _inside_others(models: ObjectModels, slot: int, hull: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(X, Y) bool: the columns (corners (X + 1, Y + 1, 2), world xy) excluded by another object's observed
+    footprint ``K``: for ``s >= 0``, a point ``p`` inside ``(1 + s) K - s H`` is ``(1 + s) x - s h`` with ``x`` in
+    ``K`` and ``h`` in ``H``, so ``x`` lies on the segment from ``p`` to ``h``, in ``conv(H + {p})``; were ``p`` in
+    the object's projection, so would ``x`` be, inside the other's. That region is convex: a column whose four
+    corners lie inside it (by ``POINT_RADIUS_M``) for one ``s`` is excluded (``s = 0``: inside ``K``)."""
+    out = np.zeros((corners.shape[0] - 1, corners.shape[1] - 1), bool)
+    for k in np.flatnonzero(np.asarray(models.label) >= 0):
+        Tk = np.asarray(models.T_world_grid[k], np.float64)
+        if k == slot or not np.allclose(Tk[:3, 2], [0, 0, 1], atol=1e-6):
+            continue
+        other = convex_hull_2d(observed.points_world(models, int(k)))
+        if len(other) < 3:
+            continue
+        # The region's edge normals are K's and -H's (a Minkowski sum of convex polygons); its support along n
+        # is (1 + s) h_K(n) + s h_-H(n). Along every such normal the corner must lie inside.
+        normal = np.concatenate([_edge_normals(other), _edge_normals(-hull)])
+        h_k = (other @ normal.T).max(axis=0)
+        h_minus_h = (-hull @ normal.T).max(axis=0)
+        along = corners @ normal.T  # (X + 1, Y + 1, A)
+        for s in SCALES:
+            inside = np.all(along <= (1 + s) * h_k + s * h_minus_h - POINT_RADIUS_M, axis=-1)
+            out |= inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:]
+    return out
+
+
+def _edge_normals(polygon: np.ndarray) -> np.ndarray:
+    """(K, 2) unit outward normals of a counter-clockwise convex polygon's edges (2 vertices: both sides)."""
+    edge = np.roll(polygon, -1, axis=0) - polygon
+    edge = edge[np.linalg.norm(edge, axis=1) > 0]
+    return np.stack([edge[:, 1], -edge[:, 0]], axis=1) / np.linalg.norm(edge, axis=1, keepdims=True)
+
+
+def lateral_slack_m(intrinsics, T_world_cam: np.ndarray, low_m, high_m) -> float:
+    """The lateral slack of a free label (metres): a voxel centre is labelled at its nearest pixel, whose line of
+    sight passes within half a pixel in u and v of it, at the same camera z; at most ``0.5 z sqrt(1/fx^2 +
+    1/fy^2)`` with z the largest camera z of a corner of the box ``low_m``..``high_m`` (world, metres)."""
+    lo, hi = np.asarray(low_m, np.float64), np.asarray(high_m, np.float64)
+    corners = np.array([[a, b, c] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for c in (lo[2], hi[2])])
+    T = np.linalg.inv(np.asarray(T_world_cam, np.float64))
+    z = float((corners @ T[:3, :3].T + T[:3, 3])[:, 2].max())
+    return 0.5 * max(z, 0.0) * math.sqrt(1 / intrinsics.fx**2 + 1 / intrinsics.fy**2)
