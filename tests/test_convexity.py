@@ -1,0 +1,132 @@
+"""The convexity cut (jaxrecon.perception.convexity): the disk-in-hull kernel against a numpy oracle, jitted and
+not; the free labels' lateral slack against brute force; the cut columns against ground truth on paper instances;
+a too-coarse camera refused."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxrecon.perception import convexity, volumes
+from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.update import CoarseCameraError, perceive
+from jaxrecon.polygons import convex_hull_2d
+from sims.world import World
+
+
+def _oracle(hull: np.ndarray, apex: np.ndarray, centre: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """(N, M) float: the least signed distance of each disk centre to the edge lines of conv(hull + {apex}),
+    less the radius (positive: the disk is inside by that much); -inf for an apex inside the hull. float64."""
+    out = np.empty((len(apex), len(centre)))
+    for n, p in enumerate(apex):
+        poly = convex_hull_2d(np.vstack([hull, p]))
+        if not any(np.allclose(v, p) for v in poly):  # the apex is inside the hull: the hull is H itself
+            out[n] = -np.inf
+            continue
+        edge = np.roll(poly, -1, axis=0) - poly
+        normal = np.stack([edge[:, 1], -edge[:, 0]], 1) / np.linalg.norm(edge, axis=1, keepdims=True)
+        off = np.sum(normal * poly, axis=1)
+        out[n] = (off[None] - centre @ normal.T).min(axis=1) - radius
+    return out
+
+
+@pytest.mark.parametrize("jit", [True, False])
+def test_disk_in_apex_hull_matches_a_hull_oracle(jit):
+    """For random convex polygons (2 to 32 vertices: segments too), apexes and disks, the kernel says a disk lies
+    inside conv(H + {apex}) exactly when the oracle's margin is positive (away from the boundary: float32), and
+    never for an apex inside H."""
+    rng = np.random.default_rng(0)
+    checked = inside = 0
+    for trial in range(12):
+        k = [2, 3, 5, 32][trial % 4]
+        if k == 2:
+            pts = rng.uniform(-0.05, 0.05, (2, 2))
+        else:
+            a = np.sort(rng.uniform(0, 2 * np.pi, k))
+            r = rng.uniform(0.02, 0.06)
+            pts = np.stack([r * np.cos(a), r * 0.7 * np.sin(a)], 1) + rng.uniform(-0.02, 0.02, 2)
+        hull = convex_hull_2d(pts)
+        apex = rng.uniform(-0.15, 0.15, (300, 2))
+        centre = rng.uniform(-0.15, 0.15, (200, 2))
+        radius = rng.uniform(0.0, 0.01, 200)
+        n, o, v = convexity.hull_constraints(hull, 32)
+        args = [jnp.asarray(x, jnp.float32) for x in (n, o, v, apex, centre, radius)]
+        if jit:
+            got = np.asarray(convexity.disk_in_apex_hull(*args))
+        else:
+            with jax.disable_jit():
+                got = np.asarray(convexity.disk_in_apex_hull(*args))
+        want = _oracle(hull, apex, centre, radius)
+        sure = np.abs(want) > 1e-5
+        assert np.array_equal(got[sure], want[sure] > 0), trial
+        assert not got[np.isneginf(want)].any()
+        checked += int(sure.sum())
+        inside += int(got.sum())
+    assert inside > 1000 and checked > 0.99 * 12 * 300 * 200  # both answers are exercised
+
+
+def test_hull_constraints_refuse_a_degenerate_or_too_large_polygon():
+    with pytest.raises(ValueError, match="2 to 4 vertices"):
+        convexity.hull_constraints(np.zeros((1, 2)), 4)
+    with pytest.raises(ValueError, match="2 to 4 vertices"):
+        convexity.hull_constraints(np.random.default_rng(0).uniform(size=(5, 2)), 4)
+    with pytest.raises(ValueError, match="repeated vertex"):
+        convexity.hull_constraints(np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0]]), 4)
+
+
+def test_the_lateral_slack_bounds_how_far_a_voxel_centre_lies_from_its_pixels_line_of_sight(paper):
+    """Brute force over random points of the workspace: the point on the nearest pixel's line of sight at the
+    point's camera z lies within ``lateral_slack_m`` of it, and the bound is nearly reached (within 20 %)."""
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        camera, shelf = world.camera, world.shelf
+    cfg = PerceptionConfig.for_shelf(shelf, camera=camera)
+    ws = cfg.workspace
+    slack = convexity.lateral_slack_m(camera.intrinsics, camera.T_world_cam, ws.origin_m, ws.high_m)
+    assert cfg.free_lateral_m == slack and 0.003 < slack < PerceptionConfig(workspace=ws).free_lateral_m
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(ws.origin_m, ws.high_m, (20000, 3))
+    T_cw = np.linalg.inv(np.asarray(camera.T_world_cam, np.float64))
+    p = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+    K = np.asarray(camera.intrinsics.K, np.float64)
+    u, v = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    uc, vc = np.floor(u + 0.5), np.floor(v + 0.5)  # the nearest pixel (jaxrecon.camera.pixel_of)
+    ray = np.stack([(uc - K[0, 2]) / K[0, 0] * p[:, 2], (vc - K[1, 2]) / K[1, 1] * p[:, 2], p[:, 2]], 1)
+    dist = np.linalg.norm(ray - p, axis=1)
+    assert slack * 0.8 < dist.max() <= slack
+
+
+def test_perceive_refuses_a_camera_coarser_than_the_belief_assumes(paper):
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        obs = world.observe()
+        cfg = PerceptionConfig.for_shelf(world.shelf, camera=world.camera)
+    perceive(init_belief(cfg), obs)  # the camera's own slack: accepted
+    tight = dataclasses.replace(cfg, free_lateral_m=0.5 * cfg.free_lateral_m)
+    with pytest.raises(CoarseCameraError, match="free_lateral_m"):
+        perceive(init_belief(tight), obs)
+
+
+@pytest.mark.parametrize("name", ["5-2-2", "8-2-3", "11-3-7"])
+def test_cut_columns_hold_no_part_of_their_object(paper, name):
+    """After the first view, no true interior point of an object lies
+    in a column the cut clears from its slot, and the cut clears something (most slots' grids are wider than
+    their objects, and their shadows reach past them)."""
+    with World(paper.get(name), paper.shelf, paper.camera) as world:
+        cfg = PerceptionConfig.for_shelf(world.shelf, camera=world.camera)
+        b = perceive(init_belief(cfg), world.observe())
+        m, g = b.models, b.models.grid
+        free_xyz = cfg.workspace.centres_np()[~np.asarray(b.net_occluded)]
+        labels = np.asarray(m.label)
+        cleared = 0
+        for s in np.flatnonzero(labels >= 0):
+            cut = convexity.excluded_columns(m, int(s), free_xyz, cfg.free_lateral_m, cfg.trunc_m)
+            pts = world.truth.interior_points(int(labels[s]), 0.0)
+            T = np.asarray(m.T_world_grid[s], np.float64)
+            idx = np.floor(((pts - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
+            ins = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
+            assert not cut[idx[ins, 0], idx[ins, 1]].any(), (name, int(s))
+            cleared += int((np.asarray(volumes.conservative_in_shelf(b))[s] & cut[:, :, None]).sum())
+        assert cleared > 1000
