@@ -207,3 +207,35 @@ def test_reveal_moves_the_reconstructed_objects_in_front_of_a_partly_seen_one(pa
         assert r.status == "ok", r.reason
         assert r.details["moved"], r.details
         assert codes(ctx)[k] == order.REVEALED
+
+
+def test_a_refused_lowering_retracts_out_of_the_shelf_and_puts_the_object_back(paper, monkeypatch):
+    """When the lowering at a placement is refused after the insertion (here: its lift check refuses once), the
+    robot backs out along the insertion before anything else, so the recovery plans from outside the shelf: the
+    object goes back where it stood, with zero ground-truth collisions and the cup empty."""
+    from jaxrecon.planning import grasping
+    from jaxrecon.planning.rearrange import move_object, plan_placement
+
+    front = ObjectSpec("box", (0.06, 0.0, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+    instance = Instance(name="one-box", n_objects=1, level=1, objects=(front,))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        j = int(np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)[0])
+        ctx.belief = dataclasses.replace(ctx.belief, status=order.mark_reconstructed(ctx.belief.status, j))
+        cfg = RearrangeConfig()
+        goal, why = plan_placement(ctx, j, np.zeros(ctx.belief.config.workspace.shape, bool), cfg)
+        assert goal is not None, why
+        calls = []
+        check = grasping.lift_sweep_problem
+
+        def refuse_once_when_placing(belief, slot, lift_m):
+            calls.append(slot)
+            return "refused for the test" if len(calls) == 2 else check(belief, slot, lift_m)  # 1: the pick's
+
+        monkeypatch.setattr(grasping, "lift_sweep_problem", refuse_once_when_placing)
+        why = move_object(ctx, j, goal, cfg)
+        assert "refused for the test" in why and "retracted out of the shelf" in why and "object put back" in why
+        assert len(calls) == 3  # the pick, the refused lowering, the put-back's lowering
+        assert world.audit.collisions == []
+        assert world.held is None and ctx.held_slot is None
+        assert np.allclose(world.truth.object_poses()[0][:3, 3], front.position, atol=2e-3)  # where it stood

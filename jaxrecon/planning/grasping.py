@@ -357,6 +357,17 @@ def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
     return ctx.execute(retreat, f"retreat {i}")
 
 
+def _retract(ctx: Planner, i: int, insert: np.ndarray) -> str:
+    """Holding ``i`` at the end of the executed straight ``insert`` (dense): back out along it, re-checked with the
+    held checker, so that a recovery plans from outside the shelf. The note to append to the failure."""
+    ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
+    back, why = ctx.checked(insert[::-1], "retract")
+    if back is None:
+        return f"; not retracted: {why} (object still held)"
+    why = ctx.execute(back, f"retract {i}")
+    return f"; retract: {why} (object still held)" if why else "; retracted out of the shelf (object still held)"
+
+
 def _plan_and_go(ctx: Planner, q_goal: np.ndarray, plan_label: str, label: str) -> str:
     """Plan a motion to ``q_goal`` with the checker as configured and execute it; "" or why not."""
     path, why = ctx.plan(q_goal, plan_label)
@@ -475,10 +486,13 @@ def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     down, why = ctx.checked(up[::-1], "lower")
     ctx.belief = saved
     if down is None:
-        return why + " (object still held)"
+        return why + _retract(ctx, i, insert)
     T_rest_grid = kin.fk(down[-1:])[0] @ ctx.T_tcp_grid
     why = _lower_and_release(ctx, i, cfg, down, T_rest_grid, f"place {i}")
     if why:
+        if why.endswith("(object still held)"):  # refused before anything moved: the object is still lifted
+            ctx.belief = saved
+            return why.removesuffix(" (object still held)") + _retract(ctx, i, insert)
         return why
     retreat, why = ctx.checked(back_up[::-1], "retreat")
     if retreat is None:
