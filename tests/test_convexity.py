@@ -118,11 +118,15 @@ def test_cut_columns_hold_no_part_of_their_object(paper, name):
         cfg = PerceptionConfig.for_shelf(world.shelf, camera=world.camera)
         b = perceive(init_belief(cfg), world.observe())
         m, g = b.models, b.models.grid
-        free_xyz = cfg.workspace.centres_np()[~np.asarray(b.net_occluded)]
+        free = ~np.asarray(b.net_occluded)
         labels = np.asarray(m.label)
         cleared = 0
         for s in np.flatnonzero(labels >= 0):
-            cut = convexity.excluded_columns(m, int(s), free_xyz, cfg.free_lateral_m, cfg.trunc_m)
+            cut = convexity.excluded_columns(
+                m, int(s), free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, None, False
+            )
+            edge = convexity.excluded_columns(m, int(s), free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m)
+            assert not (edge & ~cut).any()  # the edge disks are some of the disks
             pts = world.truth.interior_points(int(labels[s]), 0.0)
             T = np.asarray(m.T_world_grid[s], np.float64)
             idx = np.floor(((pts - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)

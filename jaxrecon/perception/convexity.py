@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrecon.perception import footprint as observed
+from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.tsdf import ObjectModels
 from jaxrecon.polygons import convex_hull_2d
 
@@ -109,10 +110,12 @@ def _bucket(n: int) -> int:
 def excluded_columns(
     models: ObjectModels,
     slot: int,
-    free_xyz: np.ndarray,
+    free: np.ndarray,
+    workspace: VoxelGrid,
     free_lateral_m: float,
     trunc_m: float,
     columns: np.ndarray | None = None,
+    edge_only: bool = True,
 ) -> np.ndarray:
     """(X, Y) bool: the columns of ``slot``'s grid that hold no part of its object (module docs), for an upright
     grid of a slot that never moved; all False when nothing can be said (fewer than 2 footprint points, no
@@ -121,10 +124,13 @@ def excluded_columns(
     Args:
       models: the object models (footprints, grid poses, TSDFs).
       slot: the slot.
-      free_xyz: (F, 3) world centres of the workspace voxels observed free (in any frame), metres.
+      free: (Xw, Yw, Zw) bool, the workspace voxels observed free (in any frame; ``~belief.net_occluded``).
+      workspace: the workspace grid (world frame).
       free_lateral_m: the free labels' lateral slack (``PerceptionConfig.free_lateral_m``), metres.
       trunc_m: the TSDF truncation distance, metres.
       columns: optional (X, Y) bool, the only columns to look at (e.g. those with volume left); others False.
+      edge_only: use only the workspace columns (with a free voxel low enough) on the edge of that free set (a
+        4-neighbour without one); the disks inside it rarely add a column and cost the most.
 
     The object's top is at least its highest optimistic voxel centre less ``2 * trunc_m + free_lateral_m``: such
     a voxel lies within the truncation (along camera z, at most 1.74 times that along a ray of a 90 degree field
@@ -151,9 +157,14 @@ def excluded_columns(
     local = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
     corners = local @ T[:2, :2].T + T[:2, 3]
     lo, hi = corners.min(axis=0) - free_lateral_m, corners.max(axis=0) + free_lateral_m
-    free = np.asarray(free_xyz, np.float64).reshape(-1, 3)
-    free = free[(free[:, 2] <= z_max) & np.all((free[:, :2] >= lo) & (free[:, :2] <= hi), axis=1)]
-    disks = [np.unique(free[:, :2], axis=0)]
+    wo, wv = np.asarray(workspace.origin_m), workspace.voxel_m
+    low = wo[2] + (np.arange(workspace.shape[2]) + 0.5) * wv <= z_max
+    cols = np.asarray(free)[:, :, low].any(axis=2)  # (Xw, Yw): a free centre low enough in the column
+    if edge_only:
+        pad = np.pad(cols, 1)
+        cols = cols & ~(pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:])
+    xy = wo[:2] + (np.argwhere(cols) + 0.5) * wv
+    disks = [xy[np.all((xy >= lo) & (xy <= hi), axis=1)]]
     radii = [np.full(len(disks[0]), free_lateral_m)]
     for k in np.flatnonzero(np.asarray(models.label) >= 0):
         Tk = np.asarray(models.T_world_grid[k], np.float64)
@@ -162,14 +173,6 @@ def excluded_columns(
             pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
             disks.append(pts)
             radii.append(np.full(len(pts), POINT_RADIUS_M))
-    out = _inside_others(models, slot, hull, corners.reshape(X + 1, Y + 1, 2))
-    centres, radius = np.concatenate(disks), np.concatenate(radii)
-    if len(centres) == 0:
-        return out
-    m = _bucket(len(centres))
-    pad = m - len(centres)
-    centres = np.concatenate([centres, np.repeat(centres[:1], pad, axis=0)])
-    radius = np.concatenate([radius, np.full(pad, np.inf)])  # an infinite disk lies in no hull
     # Only the corners of the columns asked for (padded to a bucket: few compilations).
     want = np.ones((X, Y), bool) if columns is None else np.asarray(columns, bool)
     used = np.zeros((X + 1, Y + 1), bool)
@@ -178,45 +181,62 @@ def excluded_columns(
             used[dx : X + dx, dy : Y + dy] |= want
     flat = np.flatnonzero(used.reshape(-1))
     if len(flat) == 0:
-        return out & want
+        return none
+    regions = _inside_others(models, slot, hull, corners[flat], lo, hi)  # (corner, region)
+    inside = np.zeros(((X + 1) * (Y + 1), regions.shape[1]), bool)
+    inside[flat] = regions
+    out = _columns_of(inside.reshape(X + 1, Y + 1, -1))
+    centres, radius = np.concatenate(disks), np.concatenate(radii)
+    if len(centres) == 0:
+        return want & out
+    m = _bucket(len(centres))
+    pad = m - len(centres)
+    centres = np.concatenate([centres, np.repeat(centres[:1], pad, axis=0)])
+    radius = np.concatenate([radius, np.full(pad, np.inf)])  # an infinite disk lies in no hull
     apex = corners[np.concatenate([flat, np.repeat(flat[:1], _bucket(len(flat)) - len(flat))])]
     normals, offsets, vertices = hull_constraints(hull, observed.N_DIRECTIONS)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     got = np.asarray(disk_in_apex_hull(f32(normals), f32(offsets), f32(vertices), f32(apex), f32(centres), f32(radius)))
     inside = np.zeros(((X + 1) * (Y + 1), m), bool)
     inside[flat] = got[: len(flat)]
-    inside = inside.reshape(X + 1, Y + 1, m)
-    return want & (out | np.any(inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:], axis=-1))
+    return want & (out | _columns_of(inside.reshape(X + 1, Y + 1, m)))
+
+
+def _columns_of(inside: np.ndarray) -> np.ndarray:
+    """(X, Y) bool: the columns whose four corners are all inside one region, from (X + 1, Y + 1, R) bool."""
+    return np.any(inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:], axis=-1)
 
 
 #: The scales ``s`` of :func:`_inside_others`' regions ``(1 + s) K - s H``.
 SCALES = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 
 
-def _inside_others(models: ObjectModels, slot: int, hull: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """(X, Y) bool: the columns (corners (X + 1, Y + 1, 2), world xy) excluded by another object's observed
-    footprint ``K``: for ``s >= 0``, a point ``p`` inside ``(1 + s) K - s H`` is ``(1 + s) x - s h`` with ``x`` in
-    ``K`` and ``h`` in ``H``, so ``x`` lies on the segment from ``p`` to ``h``, in ``conv(H + {p})``; were ``p`` in
-    the object's projection, so would ``x`` be, inside the other's. That region is convex: a column whose four
-    corners lie inside it (by ``POINT_RADIUS_M``) for one ``s`` is excluded (``s = 0``: inside ``K``)."""
-    out = np.zeros((corners.shape[0] - 1, corners.shape[1] - 1), bool)
+def _inside_others(models: ObjectModels, slot: int, hull: np.ndarray, corners: np.ndarray, lo, hi) -> np.ndarray:
+    """(C,) bool: the corners (C, 2), world xy, inside a region that another object's observed footprint ``K``
+    keeps the object out of: for ``s >= 0``, a point ``p`` inside ``(1 + s) K - s H`` is ``(1 + s) x - s h`` with
+    ``x`` in ``K`` and ``h`` in ``H``, so ``x`` lies on the segment from ``p`` to ``h``, in ``conv(H + {p})``; were
+    ``p`` in the object's projection, so would ``x`` be, inside the other's. That region is convex: a column whose
+    four corners lie inside it (by ``POINT_RADIUS_M``) for one ``s`` and one ``K`` is excluded (``s = 0``: inside
+    ``K``). For corners and ``H`` in the box ``lo``..``hi``, ``x`` is too, so footprints outside it are skipped.
+    A corner is reported inside when it is for some region; :func:`excluded_columns` needs the four corners of a
+    column in one region, so the regions are tested one at a time."""
+    out = np.zeros(len(corners), bool)
+    regions = []
     for k in np.flatnonzero(np.asarray(models.label) >= 0):
         Tk = np.asarray(models.T_world_grid[k], np.float64)
         if k == slot or not np.allclose(Tk[:3, 2], [0, 0, 1], atol=1e-6):
             continue
         other = convex_hull_2d(observed.points_world(models, int(k)))
-        if len(other) < 3:
+        if len(other) < 3 or np.any(other.max(axis=0) < lo) or np.any(other.min(axis=0) > hi):
             continue
         # The region's edge normals are K's and -H's (a Minkowski sum of convex polygons); its support along n
         # is (1 + s) h_K(n) + s h_-H(n). Along every such normal the corner must lie inside.
         normal = np.concatenate([_edge_normals(other), _edge_normals(-hull)])
-        h_k = (other @ normal.T).max(axis=0)
-        h_minus_h = (-hull @ normal.T).max(axis=0)
-        along = corners @ normal.T  # (X + 1, Y + 1, A)
+        h_k, h_minus_h = (other @ normal.T).max(axis=0), (-hull @ normal.T).max(axis=0)
+        along = corners @ normal.T  # (C, A)
         for s in SCALES:
-            inside = np.all(along <= (1 + s) * h_k + s * h_minus_h - POINT_RADIUS_M, axis=-1)
-            out |= inside[:-1, :-1] & inside[1:, :-1] & inside[:-1, 1:] & inside[1:, 1:]
-    return out
+            regions.append(np.all(along <= (1 + s) * h_k + s * h_minus_h - POINT_RADIUS_M, axis=-1))
+    return np.stack(regions, axis=-1) if regions else out[:, None]
 
 
 def _edge_normals(polygon: np.ndarray) -> np.ndarray:

@@ -419,10 +419,11 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
     if not todo:
         return
     cfg = belief.config
-    free_xyz = cfg.workspace.centres_np()[~np.asarray(belief.net_occluded)]
+    free = ~np.asarray(belief.net_occluded)
+    models = jax.tree.map(np.asarray, belief.models)  # numpy leaves: many small reads below
     for s in todo:
         cols = cons[s].any(axis=2)
-        cut = convexity.excluded_columns(belief.models, s, free_xyz, cfg.free_lateral_m, cfg.trunc_m, cols)
+        cut = convexity.excluded_columns(models, s, free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols)
         cons[s] &= ~cut[:, :, None]
 
 
