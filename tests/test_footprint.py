@@ -72,6 +72,45 @@ def test_fuse_matches_a_numpy_oracle_jitted_and_not(first_view):
     np.testing.assert_allclose(np.asarray(h2), np.asarray(h), atol=1e-6)
 
 
+def test_fuse_top_matches_a_numpy_oracle_and_bounds_the_true_tops(first_view):
+    """The highest seen surface point per slot, jitted and not, equals the numpy back-projection's (float32), lies
+    at most 0.1 mm above the object's true top, and within a pixel's reach (1 cm) below it; the perceived belief
+    holds it; recentring keeps its world height; activation clears it."""
+    obs, belief, poses, objects = first_view
+    m = belief.models
+    cam = Camera.from_info(obs.camera)
+    top0 = np.full(m.n_slots, -np.inf, np.float32)
+    args = (top0, m.T_world_grid, m.label, cam, np.asarray(obs.depth_m), np.asarray(obs.seg))
+    got = np.asarray(jax.jit(footprint.fuse_top)(*args))
+    with jax.disable_jit():
+        eager = np.asarray(footprint.fuse_top(*args))
+    H, W = obs.depth_m.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    K = np.asarray(cam.K, np.float64)
+    z = np.asarray(obs.depth_m, np.float64)
+    p_cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], -1).reshape(-1, 3)
+    T_wc = np.linalg.inv(np.asarray(cam.T_cam_world, np.float64))
+    p = p_cam @ T_wc[:3, :3].T + T_wc[:3, 3]
+    seg = np.asarray(obs.seg).reshape(-1)
+    labels = np.asarray(m.label)
+    for s in range(m.n_slots):
+        sel = (seg == labels[s]) & (z.reshape(-1) > 0) if labels[s] >= 0 else np.zeros(len(seg), bool)
+        if not sel.any():
+            assert np.isneginf(got[s]) and np.isneginf(eager[s])
+            continue
+        T = np.asarray(m.T_world_grid[s], np.float64)
+        want = ((p[sel] - T[:3, 3]) @ T[:3, :3])[:, 2].max()
+        assert abs(got[s] - want) < 2e-5 and abs(eager[s] - want) < 2e-5
+        world_top = footprint.seen_top_world(m, s)
+        true_top = poses[labels[s]][2, 3] + objects[labels[s]].half_height
+        assert true_top - 0.01 < world_top < true_top + 1e-4, (s, world_top, true_top)
+    np.testing.assert_allclose(np.asarray(m.seen_top_z), got, atol=2e-5)
+    s = int(np.flatnonzero(labels >= 0)[0])
+    moved = tsdf.recentre(m, s, np.array([2, -3, 1]))
+    assert abs(footprint.seen_top_world(moved, s) - footprint.seen_top_world(m, s)) < 1e-6
+    assert np.isneginf(footprint.seen_top_world(tsdf.activate(m, s, s, np.asarray(m.T_world_grid[s])), s))
+
+
 def test_kept_points_lie_in_the_true_top_down_projections(first_view):
     """Every kept point of every seen object lies within 0.1 mm of its object's top-down projection."""
     _, belief, poses, objects = first_view

@@ -42,6 +42,32 @@ def test_a_partly_hidden_target_is_refused_until_its_blocker_is_reconstructed(sc
     assert world.audit.motions == 0
 
 
+def test_an_object_only_in_the_tool_corridor_blocks_only_when_it_can_be_moved(scene, monkeypatch):
+    """An object whose volume meets the target's tool corridor but not its sweep is a blocker when reconstructed
+    (it is moved away) and is left where it is otherwise (``corridor_left``: the pick's checker decides)."""
+    from jaxrecon.planning import rearrange as R
+
+    world, ctx = scene
+    b = ctx.belief
+    assert codes(ctx)[0] == order.REVEALED and codes(ctx)[1] == order.PARTIAL
+    assert blockers(b, ctx.env.camera, 0) == ([], blockers(b, ctx.env.camera, 0)[1])  # nothing before
+    real = R._corridor_obstacles
+
+    def corridor_meets_1(belief, i, cons_ws, lift_m, corridor_m):
+        out = np.zeros_like(real(belief, i, cons_ws, lift_m, corridor_m))
+        out[1] = cons_ws[1]  # as if all of object 1 were in the corridor
+        return out
+
+    monkeypatch.setattr(R, "_corridor_obstacles", corridor_meets_1)
+    hit, details = blockers(b, ctx.env.camera, 0)
+    assert hit == [] and details["corridor_left"] == [1]
+    real_codes = order.status_codes(b.status)
+    as_if = np.where(np.arange(len(real_codes)) == 1, order.RECONSTRUCTED, real_codes)
+    monkeypatch.setattr(order, "status_codes", lambda status: as_if)  # as if object 1 were reconstructed
+    hit, details = blockers(b, ctx.env.camera, 0)
+    assert hit == [1] and details["corridor_left"] == []
+
+
 def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_front(scene):
     from jaxrecon.perception import volumes
     from jaxrecon.planning import placement

@@ -165,3 +165,38 @@ def test_a_tilted_grid_is_refused(belief):
     T = m.T_world_grid[0].at[:3, :3].set(R)
     b = dataclasses.replace(belief, models=dataclasses.replace(m, T_world_grid=m.T_world_grid.at[0].set(T)))
     assert lift_sweep_problem(b, 0, 0.02) == "the grid is not upright"
+
+
+def test_a_silhouette_column_is_checked_from_the_objects_top_not_from_its_own_low_voxels(belief):
+    """An observed column of object 0 whose voxels above a low one were seen free (a silhouette's sliver: the
+    voxel centres miss the object, a sliver of it may still stand there up to its top). Another object's surface
+    in that column below object 0's top lies where the prism would be or where nothing moves: no refusal. The same
+    surface over object 0's top: refused."""
+    m = belief.models
+    g = m.grid
+    opt = np.asarray(volumes.optimistic(m))[0]
+    ix, iy = np.argwhere(opt.any(axis=2))[0]
+    low = int(np.flatnonzero(opt[ix, iy])[0])
+    tsdf, weight = np.array(m.tsdf), np.array(m.weight)
+    tsdf[0][ix, iy, low + 1 :], weight[0][ix, iy, low + 1 :] = 1.0, 1.0  # seen free above its lowest voxel
+    top_layer = int(np.flatnonzero(opt.any(axis=(0, 1))).max())
+    k = int(np.flatnonzero(np.asarray(m.label) < 0)[0])
+    tsdf[k], weight[k] = 1.0, 1.0  # another slot on object 0's grid, observed empty ...
+
+    def with_surface_at(layer: int):
+        t = tsdf.copy()
+        t[k][ix, iy, layer] = -0.5  # ... but for one surface voxel in that column
+        models = dataclasses.replace(
+            m,
+            tsdf=jnp.asarray(t),
+            weight=jnp.asarray(weight),
+            label=m.label.at[k].set(k),
+            T_world_grid=m.T_world_grid.at[k].set(m.T_world_grid[0]),
+        )
+        return dataclasses.replace(belief, models=models)
+
+    # Two voxels over the column's own top (the lift's reach from there), well under object 0's top.
+    assert low + 2 < top_layer - (2 * belief.config.trunc_m + belief.config.free_lateral_m) / g.voxel_m - 1
+    assert lift_sweep_problem(with_surface_at(low + 2), 0, 0.02) == ""
+    over = with_surface_at(top_layer + 2)
+    assert f"meet objects [{k}]" in lift_sweep_problem(over, 0, 0.02)

@@ -132,10 +132,11 @@ def excluded_columns(
       edge_only: use only the workspace columns (with a free voxel low enough) on the edge of that free set (a
         4-neighbour without one); the disks inside it rarely add a column and cost the most.
 
-    The object's top is at least its highest optimistic voxel centre less ``2 * trunc_m + free_lateral_m``: such
-    a voxel lies within the truncation (along camera z, at most 1.74 times that along a ray of a 90 degree field
-    of view) behind a surface point of the object seen at its pixel. Free centres below that less
-    ``free_lateral_m`` count.
+    The object's top is at least its highest surface point seen (``seen_top_z``), and at least its highest
+    optimistic voxel centre less ``2 * trunc_m + free_lateral_m``: such a voxel lies within the truncation (along
+    camera z, at most 1.74 times that along a ray of a 90 degree field of view) behind a surface point of the
+    object seen at its pixel. Free centres below the higher bound less ``free_lateral_m`` count (the point its
+    pixel saw free is within that of them).
     """
     g = models.grid
     X, Y = g.shape[0], g.shape[1]
@@ -150,7 +151,8 @@ def excluded_columns(
     if not opt.any():
         return none
     top_z = T[2, 3] + g.origin_m[2] + (np.flatnonzero(opt.any(axis=(0, 1))).max() + 0.5) * g.voxel_m
-    z_max = top_z - 2 * trunc_m - 2 * free_lateral_m
+    seen_top = observed.seen_top_world(models, slot)  # exact: the top is at least as high
+    z_max = max(top_z - 2 * trunc_m - 2 * free_lateral_m, seen_top - free_lateral_m - 1e-4)
     # The grid's corners in the world, and its xy box (disks outside it cannot lie in a hull of its points).
     cx = g.origin_m[0] + np.arange(X + 1) * g.voxel_m
     cy = g.origin_m[1] + np.arange(Y + 1) * g.voxel_m

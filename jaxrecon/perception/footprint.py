@@ -12,7 +12,9 @@ directions between the K kept ones: a circle of radius r loses at most r (1 - co
 r = 4 cm and K = 32.
 
 ``xy`` (B, K, 2) float32 and ``h`` (B, K) float32 are fields of :class:`tsdf.ObjectModels` (``footprint_xy``,
-``footprint_h``); ``h`` is -inf where a slot has seen no point. The kernels here are pure and traceable.
+``footprint_h``); ``h`` is -inf where a slot has seen no point. So is ``seen_top_z`` (B,), the grid-frame z
+of the highest point seen (:func:`fuse_top`): an object's top is at least that high. The kernels here are pure
+and traceable.
 """
 
 from __future__ import annotations
@@ -50,19 +52,9 @@ def empty(n_slots: int, k: int = N_DIRECTIONS) -> tuple[jax.Array, jax.Array]:
     return jnp.zeros((n_slots, k, 2), jnp.float32), jnp.full((n_slots, k), -jnp.inf, jnp.float32)
 
 
-def fuse(xy, h, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.Array, jax.Array]:
-    """The footprints with one frame's pixels added (pure, traceable; no input checks).
-
-    Args:
-      xy: (B, K, 2) float32 kept points, grid-frame metres; h: (B, K) float32 their support values.
-      T_world_grid: (B, 4, 4) slot grid poses (at this frame); label: (B,) int32 slot labels (-1 unused).
-      camera: the frame's camera; depth_m: (H, W) camera z, metres (0: no return); seg: (H, W) int32 labels.
-
-    Returns:
-      (xy, h) updated: per slot and direction, the farther of the kept point and this frame's farthest pixel of
-      the slot's label (pixels of other labels, without a return, or of unused slots change nothing).
-    """
-    B, K = h.shape
+def _slot_pixels(B: int, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.Array, jax.Array]:
+    """(slot (m,) int32, B for none; grid-frame point (m, 3)) of the frame's first ``MAX_PIXELS`` object pixels
+    with a return, in raster order (m = min(MAX_PIXELS, H W)), back-projected exactly into their slot's grid."""
     lab = seg.reshape(-1)
     valid = (lab >= 0) & (lab < B) & (depth_m.reshape(-1) > 0)
     m = min(MAX_PIXELS, lab.shape[0])
@@ -78,7 +70,25 @@ def fuse(xy, h, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.
     )  # label -> slot (B: none)
     s = jnp.where(ok, slot_of_label[jnp.clip(lab[pix], 0, B)], B)
     T = T_world_grid[jnp.minimum(s, B - 1)]  # (m, 4, 4)
-    local = jnp.einsum("nji,nj->ni", T[:, :3, :3], pts - T[:, :3, 3])[:, :2]  # R^T (p - t): grid-frame xy
+    return s, jnp.einsum("nji,nj->ni", T[:, :3, :3], pts - T[:, :3, 3])  # R^T (p - t): grid-frame points
+
+
+def fuse(xy, h, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.Array, jax.Array]:
+    """The footprints with one frame's pixels added (pure, traceable; no input checks).
+
+    Args:
+      xy: (B, K, 2) float32 kept points, grid-frame metres; h: (B, K) float32 their support values.
+      T_world_grid: (B, 4, 4) slot grid poses (at this frame); label: (B,) int32 slot labels (-1 unused).
+      camera: the frame's camera; depth_m: (H, W) camera z, metres (0: no return); seg: (H, W) int32 labels.
+
+    Returns:
+      (xy, h) updated: per slot and direction, the farther of the kept point and this frame's farthest pixel of
+      the slot's label (pixels of other labels, without a return, or of unused slots change nothing).
+    """
+    B, K = h.shape
+    s, local3 = _slot_pixels(B, T_world_grid, label, camera, depth_m, seg)
+    m = s.shape[0]
+    local = local3[:, :2]
     proj = local @ jnp.asarray(directions(K)).T  # (m, K)
     # One segment_max finds each (slot, direction)'s farthest pixel: the key is the projection rounded to
     # _KEY_STEP_M in its high bits and the pixel index in its low bits. The pixel kept is within _KEY_STEP_M of
@@ -91,6 +101,22 @@ def fuse(xy, h, T_world_grid, label, camera: Camera, depth_m, seg) -> tuple[jax.
     new_h = jnp.einsum("bkj,kj->bk", new_xy, jnp.asarray(directions(K)))
     better = found & (new_h > h)
     return jnp.where(better[..., None], new_xy, xy), jnp.where(better, new_h, h)
+
+
+def fuse_top(top_z, T_world_grid, label, camera: Camera, depth_m, seg) -> jax.Array:
+    """(B,) float32 ``top_z`` (grid-frame z of each slot's highest seen surface point, -inf: none) with one frame's
+    pixels added: the same pixels as :func:`fuse` (the first ``MAX_PIXELS`` object pixels with a return, in raster
+    order), back-projected exactly. Pure, traceable; no input checks."""
+    B = top_z.shape[0]
+    s, local3 = _slot_pixels(B, T_world_grid, label, camera, depth_m, seg)
+    best = jax.ops.segment_max(jnp.where(s < B, local3[:, 2], -jnp.inf), s, num_segments=B + 1)[:B]
+    return jnp.maximum(top_z, best)
+
+
+def seen_top_world(models, slot: int) -> float:
+    """World z of ``slot``'s highest seen surface point (metres; -inf if none), for an upright grid."""
+    T = np.asarray(models.T_world_grid[slot], np.float64)
+    return float(T[2, 3] + np.asarray(models.seen_top_z[slot], np.float64))
 
 
 def shift(xy, h, offset_xy) -> tuple[jax.Array, jax.Array]:

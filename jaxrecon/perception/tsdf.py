@@ -86,6 +86,8 @@ class ObjectModels:
       footprint_xy, footprint_h: (B, K, 2) and (B, K) float32, the observed footprint of each slot: its
         farthest back-projected surface point along each of K grid-plane directions, grid-frame metres, and
         its support value (-inf: none seen); see :mod:`jaxrecon.perception.footprint`.
+      seen_top_z: (B,) float32 grid-frame z of the highest back-projected surface point seen of each slot
+        (-inf: none seen): the object's top is at least that high (:func:`footprint.fuse_top`).
       grid: the shared object grid, voxel centres in the grid frame (static).
       trunc_m: truncation distance, metres (static).
       max_weight: cap of the weight (static).
@@ -97,6 +99,7 @@ class ObjectModels:
     label: jax.Array
     footprint_xy: jax.Array
     footprint_h: jax.Array
+    seen_top_z: jax.Array
     grid: VoxelGrid = dataclasses.field(metadata=dict(static=True))
     trunc_m: float = dataclasses.field(metadata=dict(static=True))
     max_weight: float = dataclasses.field(default=DEFAULT_MAX_WEIGHT, metadata=dict(static=True))
@@ -133,6 +136,7 @@ def init_models(
         label=jnp.full((int(n_slots),), UNUSED, jnp.int32),
         footprint_xy=footprint_xy,
         footprint_h=footprint_h,
+        seen_top_z=jnp.full((int(n_slots),), -jnp.inf, jnp.float32),
         grid=grid,
         trunc_m=trunc_m,
         max_weight=float(max_weight),
@@ -165,6 +169,7 @@ def _activate(models: ObjectModels, slot: jax.Array, label: jax.Array, T_world_g
         T_world_grid=models.T_world_grid.at[slot].set(jnp.asarray(T_world_grid, jnp.float32)),
         label=models.label.at[slot].set(label),
         footprint_h=models.footprint_h.at[slot].set(-jnp.inf),
+        seen_top_z=models.seen_top_z.at[slot].set(-jnp.inf),
     )
 
 
@@ -218,6 +223,7 @@ def _recentre(models: ObjectModels, slot: jax.Array, shift: jax.Array) -> Object
         models,
         footprint_xy=models.footprint_xy.at[slot].set(fxy),
         footprint_h=models.footprint_h.at[slot].set(fh),
+        seen_top_z=models.seen_top_z.at[slot].add(-offset[2]),
         tsdf=models.tsdf.at[slot].set(tsdf),
         weight=models.weight.at[slot].set(weight),
         T_world_grid=models.T_world_grid.at[slot].set(T),
@@ -341,6 +347,8 @@ def check_models(models: ObjectModels) -> None:
             f"models.footprint_xy, footprint_h: expected shapes (B, K, 2) and (B, K) with B = {B}, got "
             f"{np.shape(models.footprint_xy)} and {np.shape(models.footprint_h)}"
         )
+    if np.shape(models.seen_top_z) != (B,):
+        raise ShapeError(f"models.seen_top_z: expected shape {(B,)}, got {np.shape(models.seen_top_z)}")
 
 
 def fuse(models: ObjectModels, camera: Camera, depth_m, seg) -> ObjectModels:

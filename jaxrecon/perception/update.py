@@ -96,7 +96,10 @@ def _activate_new(
 
     tsdf_v, weight = jax.lax.cond(jnp.any(new), reset, lambda a: a, (models.tsdf, models.weight))
     footprint_h = jnp.where(new[:, None], -jnp.inf, models.footprint_h)
-    return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T, label=label, footprint_h=footprint_h)
+    top = jnp.where(new, -jnp.inf, models.seen_top_z)
+    return dataclasses.replace(
+        models, tsdf=tsdf_v, weight=weight, T_world_grid=T, label=label, footprint_h=footprint_h, seen_top_z=top
+    )
 
 
 def _deep_free(net_occluded, T_world_grid, config: PerceptionConfig):
@@ -151,7 +154,10 @@ def recentre_all(models: tsdf.ObjectModels, shift) -> tsdf.ObjectModels:
     offset = shift.astype(jnp.float32) * models.grid.voxel_m
     T = models.T_world_grid.at[:, :3, 3].add(offset)
     fxy, fh = footprint.shift(models.footprint_xy, models.footprint_h, offset[:, :2])
-    return dataclasses.replace(models, tsdf=tsdf_v, weight=weight, T_world_grid=T, footprint_xy=fxy, footprint_h=fh)
+    top = models.seen_top_z - offset[:, 2]
+    return dataclasses.replace(
+        models, tsdf=tsdf_v, weight=weight, T_world_grid=T, footprint_xy=fxy, footprint_h=fh, seen_top_z=top
+    )
 
 
 @jax.jit
@@ -187,7 +193,8 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
     fxy, fh = footprint.fuse(
         models.footprint_xy, models.footprint_h, models.T_world_grid, models.label, camera, depth_m, seg
     )
-    models = dataclasses.replace(models, footprint_xy=fxy, footprint_h=fh)
+    top = footprint.fuse_top(models.seen_top_z, models.T_world_grid, models.label, camera, depth_m, seg)
+    models = dataclasses.replace(models, footprint_xy=fxy, footprint_h=fh, seen_top_z=top)
     return dataclasses.replace(
         belief,
         net_occluded=net,

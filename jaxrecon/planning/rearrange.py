@@ -195,14 +195,17 @@ def blockers(
     """(slots to move for ``i``, details). Volumes: :func:`volumes.plausible_volumes` (revealed and reconstructed
     objects' conservative volumes cut to where the object can be), by voxel centres.
 
-    To move: every object whose volume meets ``i``'s sweep or its tool corridor (:func:`tool_corridor`, radius
-    ``corridor_m``, outside ``i``'s own volume), or that its extraction
+    To move: every object whose volume meets ``i``'s sweep, or that its extraction
     check meets (``primitives.extraction_hits`` on the belief as the pick will carry it,
     :func:`primitives.with_grasp_cuts` with ``max_depth_m``; None: no cut), and every reconstructed object whose
-    volume meets its vision cone.
+    volume meets its tool corridor (:func:`tool_corridor`, radius ``corridor_m``, outside ``i``'s own volume) or
+    its vision cone.
     An unreconstructed object that meets only the cone is left where it is (``details["cone_left"]``): ``i``
     is fully revealed, so no object truly stands between it and the camera, and an unreconstructed object's
-    volume there is its unseen depth, which moving ``i`` out cannot hit.
+    volume there is its unseen depth, which moving ``i`` out cannot hit. One that meets only the corridor (not the
+    sweep) is left too (``details["corridor_left"]``): the corridor adds the tool's clearance with slack, and
+    the pick checks the robot's own motions against every volume (the checker's margin), refusing the pick if
+    the tool would come too near it.
     """
     sweep, cone = sweep_and_cone(belief, camera, i, lift_m, corridor_m=0.0)
     cons_ws = _centre_sampled(belief)
@@ -211,16 +214,19 @@ def blockers(
     b_cut = belief if max_depth_m is None else with_grasp_cuts(belief, i, max_depth_m)
     met = set(extraction_hits(b_cut, i, lift_m, floor_band_m)[0])
     corridor = _corridor_obstacles(belief, i, cons_ws, lift_m, corridor_m)
-    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep) or j in met or np.any(corridor[j])]
+    in_sweep = [j for j in active if np.any(cons_ws[j] & sweep) or j in met]
+    in_corridor = [j for j in active if j not in in_sweep and np.any(corridor[j])]
     sweep = sweep | np.any(corridor, axis=0)
-    in_cone = [j for j in active if j not in in_sweep and np.any(cons_ws[j] & cone)]
-    hit = in_sweep + [j for j in in_cone if codes[j] == order.RECONSTRUCTED]
+    in_cone = [j for j in active if j not in in_sweep and j not in in_corridor and np.any(cons_ws[j] & cone)]
+    rec = [j for j in in_corridor + in_cone if codes[j] == order.RECONSTRUCTED]
+    hit = in_sweep + rec
     hidden = np.asarray(belief.net_occluded) & sweep & ~cons_ws[i] & ~np.any(cons_ws, axis=0)
     return sorted(hit), {
         "sweep_voxels": int(sweep.sum()),
         "cone_voxels": int(cone.sum()),
         "hidden_in_sweep": int(hidden.sum()),
-        "cone_left": [j for j in in_cone if j not in hit],
+        "cone_left": [j for j in in_cone if j not in rec],
+        "corridor_left": [j for j in in_corridor if j not in rec],
     }
 
 
