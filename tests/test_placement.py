@@ -181,17 +181,6 @@ def test_collision_map_margins_and_extra_masks(scene):
     # Excluding a slot frees no column its conservative volume does not cover; hidden floor layers drop out.
     assert not (np.asarray(P.collision_map(belief, 1)) & ~base).any()
     assert not (np.asarray(P.collision_map(belief, -1, hidden_min_height_m=0.05)) & ~base).any()
-    # Only the layers below max_height_m count: the one-voxel extra mask at z index 25 (0.25-0.26 m) blocks its
-    # columns with a height of 0.26 m, not 0.25 m; a lower map is a subset, the shelf's height changes nothing.
-    np.testing.assert_array_equal(P.collision_map(belief, -1, extra_occupied=extra, max_height_m=0.26), with_extra)
-    low = np.asarray(P.collision_map(belief, -1, extra_occupied=extra, max_height_m=0.25))
-    np.testing.assert_array_equal(
-        low[3:6, 40:44], np.asarray(P.collision_map(belief, -1, max_height_m=0.25))[3:6, 40:44]
-    )
-    assert not (low & ~with_extra).any() and (with_extra & ~low).any()
-    np.testing.assert_array_equal(P.collision_map(belief, -1, max_height_m=float(ws.high_m[2])), base)
-    with pytest.raises(ValueError, match="max_height_m"):
-        P.collision_map(belief, -1, max_height_m=0.0)
     with pytest.raises(ShapeError, match="extra_occupied"):
         P.collision_map(belief, -1, extra_occupied=extra[:, :, :5])
     with pytest.raises(ShapeError, match="exclude_slot"):

@@ -55,7 +55,7 @@ def _dilate2d(mask: jax.Array, r: int) -> jax.Array:
     return mask
 
 
-@jax.jit(static_argnames=("wall_cells", "front_cells", "clearance_cells", "low_layers", "high_layers"))
+@jax.jit(static_argnames=("wall_cells", "front_cells", "clearance_cells", "low_layers"))
 def _collision_map(
     net_occluded: jax.Array,
     cons_ws: jax.Array,
@@ -65,13 +65,11 @@ def _collision_map(
     front_cells: int,
     clearance_cells: int,
     low_layers: int,
-    high_layers: int,
 ) -> jax.Array:
     X, Y, Z = net_occluded.shape
     others = jnp.arange(cons_ws.shape[0]) != exclude_slot
     occluded = net_occluded & (jnp.arange(Z) >= low_layers)
     blocked3 = occluded | jnp.any(cons_ws & others[:, None, None, None], axis=0) | jnp.any(extra, axis=0)
-    blocked3 = blocked3 & (jnp.arange(Z) < high_layers)  # the layers the placed object can reach
     blocked = jnp.any(blocked3, axis=2)  # (X, Y): a column is blocked if any voxel in it is
     if clearance_cells:
         blocked = _dilate2d(blocked, clearance_cells)
@@ -88,13 +86,12 @@ def collision_map(
     front_margin_m: float = 0.0,
     clearance_m: float = 0.0,
     hidden_min_height_m: float = 0.0,
-    max_height_m: float | None = None,
 ) -> jax.Array:
     """(X, Y) bool map of the shelf floor on the workspace grid's (x, y): True = blocked column.
 
-    A column is blocked if any of its voxels (floor to shelf top, or to ``max_height_m``) is net-occluded
-    (never observed free), inside any object's conservative volume other than ``exclude_slot``'s (the object
-    being placed; pass -1 to keep all), or in ``extra_occupied``. Cells within ``wall_margin_m`` of the back
+    A column is blocked if any of its voxels (floor to shelf top) is net-occluded (never observed
+    free), inside any object's conservative volume other than ``exclude_slot``'s (the object being
+    placed; pass -1 to keep all), or in ``extra_occupied``. Cells within ``wall_margin_m`` of the back
     and side walls and within ``front_margin_m`` of the opening are blocked too.
 
     Args:
@@ -108,8 +105,6 @@ def collision_map(
         are ignored (default 0: none). Safe when every hidden object reaches at least this height in
         each column it occupies (upright boxes and cylinders at least this tall); it stops a thin
         never-observed-free floor layer (a perception artefact at grazing view) from blocking rows.
-      max_height_m: only voxels reaching below this height above the workspace floor count (None: all):
-        the space an object placed or pushed along the floor can take, up to its top (plus its lift).
 
     Raises:
       ShapeError: ``exclude_slot`` not a slot, or ``extra_occupied`` of the wrong shape.
@@ -128,8 +123,6 @@ def collision_map(
     for name, value in margins.items():
         if not (math.isfinite(value) and value >= 0):
             raise ValueError(f"{name}: expected a finite margin >= 0, got {value}")
-    if max_height_m is not None and not (math.isfinite(max_height_m) and max_height_m > 0):
-        raise ValueError(f"max_height_m: expected a finite height > 0 or None, got {max_height_m}")
     if extra_occupied is None:
         extra = jnp.zeros((1, *ws.shape), bool)
     else:
@@ -152,7 +145,6 @@ def collision_map(
         _border_cells(front_margin_m, v),
         _border_cells(clearance_m, v),
         int(math.floor(hidden_min_height_m / v + 1e-9)),
-        ws.shape[2] if max_height_m is None else max(0, min(ws.shape[2], int(math.ceil(max_height_m / v - 1e-9)))),
     )
 
 

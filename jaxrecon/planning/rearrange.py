@@ -251,23 +251,16 @@ def reachable_placements(
     whose footprint, pushed along -x out of the shelf, meets no blocked cell on the way.
 
     The collision map blocks every other object's conservative volume, never-observed-free space, ``avoid``
-    ((X, Y, Z) workspace mask) and the wall margins, grown by ``clearance_m``, in the layers up to the
-    object's height (its conservative volume's) plus ``lift_m`` and ``clearance_m``: the object is pushed in
-    lifted and set down upright, and the robot above it is checked by the planner's checker. Cells in front of
-    the opening count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the
-    assumption of :func:`volumes.floor_cleared` (the planner's ``floor_band_m``)."""
+    ((X, Y, Z) workspace mask) and the wall margins, grown by ``clearance_m``. Cells in front of the opening
+    count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the assumption of
+    :func:`volumes.floor_cleared` (the planner's ``floor_band_m``)."""
     ws = belief.config.workspace
     belief = dataclasses.replace(
         belief, net_occluded=volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)
     )
-    cons = np.asarray(volumes.conservative_in_shelf(belief))[int(slot)]
-    g = belief.models.grid
-    layers = np.flatnonzero(cons.any(axis=(0, 1)))
-    height = (layers[-1] - layers[0] + 1) * g.voxel_m if len(layers) else ws.high_m[2] - ws.origin_m[2]
     cmap = np.asarray(
         placement.collision_map(
-            belief, int(slot), jnp.asarray(avoid), wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m,
-            max_height_m=height + cfg.lift_m + cfg.clearance_m,
+            belief, int(slot), jnp.asarray(avoid), wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m
         )
     )  # fmt: skip
     kernels = placement.footprints(
