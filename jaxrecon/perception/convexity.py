@@ -168,13 +168,11 @@ def excluded_columns(
     xy = wo[:2] + (np.argwhere(cols) + 0.5) * wv
     disks = [xy[np.all((xy >= lo) & (xy <= hi), axis=1)]]
     radii = [np.full(len(disks[0]), free_lateral_m)]
-    for k in np.flatnonzero(np.asarray(models.label) >= 0):
-        Tk = np.asarray(models.T_world_grid[k], np.float64)
-        if k != slot and np.allclose(Tk[:3, 2], [0, 0, 1], atol=1e-6):
-            pts = observed.points_world(models, int(k))
-            pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
-            disks.append(pts)
-            radii.append(np.full(len(pts), POINT_RADIUS_M))
+    others = _other_footprints(models, slot)
+    for pts in others:
+        pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
+        disks.append(pts)
+        radii.append(np.full(len(pts), POINT_RADIUS_M))
     # Only the corners of the columns asked for (padded to a bucket: few compilations).
     want = np.ones((X, Y), bool) if columns is None else np.asarray(columns, bool)
     used = np.zeros((X + 1, Y + 1), bool)
@@ -184,7 +182,7 @@ def excluded_columns(
     flat = np.flatnonzero(used.reshape(-1))
     if len(flat) == 0:
         return none
-    regions = _inside_others(models, slot, hull, corners[flat], lo, hi)  # (corner, region)
+    regions = _inside_others(others, hull, corners[flat], lo, hi)  # (corner, region)
     inside = np.zeros(((X + 1) * (Y + 1), regions.shape[1]), bool)
     inside[flat] = regions
     out = _columns_of(inside.reshape(X + 1, Y + 1, -1))
@@ -213,22 +211,28 @@ def _columns_of(inside: np.ndarray) -> np.ndarray:
 SCALES = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 
 
-def _inside_others(models: ObjectModels, slot: int, hull: np.ndarray, corners: np.ndarray, lo, hi) -> np.ndarray:
-    """(C,) bool: the corners (C, 2), world xy, inside a region that another object's observed footprint ``K``
-    keeps the object out of: for ``s >= 0``, a point ``p`` inside ``(1 + s) K - s H`` is ``(1 + s) x - s h`` with
-    ``x`` in ``K`` and ``h`` in ``H``, so ``x`` lies on the segment from ``p`` to ``h``, in ``conv(H + {p})``; were
-    ``p`` in the object's projection, so would ``x`` be, inside the other's. That region is convex: a column whose
+def _other_footprints(models: ObjectModels, slot: int) -> list[np.ndarray]:
+    """The kept footprint points (world xy, (M, 2)) of every other active slot with an upright grid."""
+    T = np.asarray(models.T_world_grid, np.float64)
+    return [
+        observed.points_world(models, int(k))
+        for k in np.flatnonzero(np.asarray(models.label) >= 0)
+        if k != slot and np.allclose(T[k, :3, 2], [0, 0, 1], atol=1e-6)
+    ]
+
+
+def _inside_others(others: list[np.ndarray], hull: np.ndarray, corners: np.ndarray, lo, hi) -> np.ndarray:
+    """(C, R) bool: the corners (C, 2), world xy, inside each region (R of them) that another object's observed
+    footprint ``K`` (the hull of one of ``others``' point sets) keeps the object out of: for ``s >= 0``, a point
+    ``p`` inside ``(1 + s) K - s H`` is ``(1 + s) x - s h`` with ``x`` in ``K`` and ``h`` in ``H``, so ``x`` lies
+    on the segment from ``p`` to ``h``, in ``conv(H + {p})``; were ``p`` in the object's projection, so would ``x``
+    be, inside the other's. That region is convex: a column whose
     four corners lie inside it (by ``POINT_RADIUS_M``) for one ``s`` and one ``K`` is excluded (``s = 0``: inside
     ``K``). For corners and ``H`` in the box ``lo``..``hi``, ``x`` is too, so footprints outside it are skipped.
-    A corner is reported inside when it is for some region; :func:`excluded_columns` needs the four corners of a
-    column in one region, so the regions are tested one at a time."""
-    out = np.zeros(len(corners), bool)
+    :func:`excluded_columns` needs the four corners of a column in one region, so each region has its column."""
     regions = []
-    for k in np.flatnonzero(np.asarray(models.label) >= 0):
-        Tk = np.asarray(models.T_world_grid[k], np.float64)
-        if k == slot or not np.allclose(Tk[:3, 2], [0, 0, 1], atol=1e-6):
-            continue
-        other = convex_hull_2d(observed.points_world(models, int(k)))
+    for pts in others:
+        other = convex_hull_2d(pts)
         if len(other) < 3 or np.any(other.max(axis=0) < lo) or np.any(other.min(axis=0) > hi):
             continue
         # The region's edge normals are K's and -H's (a Minkowski sum of convex polygons); its support along n
@@ -238,7 +242,7 @@ def _inside_others(models: ObjectModels, slot: int, hull: np.ndarray, corners: n
         along = corners @ normal.T  # (C, A)
         for s in SCALES:
             regions.append(np.all(along <= (1 + s) * h_k + s * h_minus_h - POINT_RADIUS_M, axis=-1))
-    return np.stack(regions, axis=-1) if regions else out[:, None]
+    return np.stack(regions, axis=-1) if regions else np.zeros((len(corners), 1), bool)
 
 
 def _edge_normals(polygon: np.ndarray) -> np.ndarray:
