@@ -41,6 +41,21 @@ from jaxrecon.polygons import convex_hull_2d
 POINT_RADIUS_M = 1e-4
 #: Margin of every containment test, metres (on the side of keeping a column).
 EPS_M = 1e-7
+#: Float32 rounding of the highest seen surface point's height, metres.
+SEEN_TOP_TOL_M = 1e-4
+
+
+def top_lower_bound_m(models: ObjectModels, slot: int, trunc_m: float, free_lateral_m: float) -> float:
+    """World z (metres) that ``slot``'s object's top is known to reach, for an upright grid with an observed voxel:
+    the higher of its highest seen surface point (``footprint.seen_top_world``, less float rounding) and its highest
+    optimistic voxel centre less ``2 * trunc_m + free_lateral_m`` (such a voxel lies within the truncation along
+    camera z, at most 1.74 times that along a ray of a 90 degree field of view, behind a surface point of the
+    object seen at its pixel, and within ``free_lateral_m`` of that pixel's line of sight)."""
+    g = models.grid
+    T = np.asarray(models.T_world_grid[slot], np.float64)
+    opt = np.asarray((models.weight[slot] > 0) & (models.tsdf[slot] <= 0))
+    top_voxel = T[2, 3] + g.origin_m[2] + (np.flatnonzero(opt.any(axis=(0, 1))).max() + 0.5) * g.voxel_m
+    return max(observed.seen_top_world(models, slot) - SEEN_TOP_TOL_M, top_voxel - 2 * trunc_m - free_lateral_m)
 
 
 @jax.jit
@@ -132,11 +147,8 @@ def excluded_columns(
       edge_only: use only the workspace columns (with a free voxel low enough) on the edge of that free set (a
         4-neighbour without one); the disks inside it rarely add a column and cost the most.
 
-    The object's top is at least its highest surface point seen (``seen_top_z``), and at least its highest
-    optimistic voxel centre less ``2 * trunc_m + free_lateral_m``: such a voxel lies within the truncation (along
-    camera z, at most 1.74 times that along a ray of a 90 degree field of view) behind a surface point of the
-    object seen at its pixel. Free centres below the higher bound less ``free_lateral_m`` count (the point its
-    pixel saw free is within that of them).
+    Free centres below :func:`top_lower_bound_m` less ``free_lateral_m`` count (the point their pixel saw free is
+    within that of them, so below the object's top).
     """
     g = models.grid
     X, Y = g.shape[0], g.shape[1]
@@ -150,9 +162,7 @@ def excluded_columns(
     opt = np.asarray((models.weight[slot] > 0) & (models.tsdf[slot] <= 0))
     if not opt.any():
         return none
-    top_z = T[2, 3] + g.origin_m[2] + (np.flatnonzero(opt.any(axis=(0, 1))).max() + 0.5) * g.voxel_m
-    seen_top = observed.seen_top_world(models, slot)  # exact: the top is at least as high
-    z_max = max(top_z - 2 * trunc_m - 2 * free_lateral_m, seen_top - free_lateral_m - 1e-4)
+    z_max = top_lower_bound_m(models, slot, trunc_m, free_lateral_m) - free_lateral_m
     # The grid's corners in the world, and its xy box (disks outside it cannot lie in a hull of its points).
     cx = g.origin_m[0] + np.arange(X + 1) * g.voxel_m
     cy = g.origin_m[1] + np.arange(Y + 1) * g.voxel_m

@@ -28,8 +28,8 @@ import math
 
 import numpy as np
 
+from jaxrecon.perception import convexity, volumes
 from jaxrecon.perception import footprint as observed
-from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.planning import primitives
 from jaxrecon.polygons import convex_hull_2d, convex_polygons_overlap
@@ -38,8 +38,6 @@ from jaxrecon.polygons import convex_hull_2d, convex_polygons_overlap
 #: are exact to float32 back-projection, about 1e-5 m; a placed object's belief pose is the robot's at the
 #: detach).
 OVERLAP_TOL_M = 1e-3
-#: Float32 rounding of the highest seen surface point's height, metres.
-SEEN_TOP_TOL_M = 1e-4
 
 
 def footprint(belief: Belief, slot: int) -> np.ndarray:
@@ -56,19 +54,17 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     observed footprint overlaps this one's (by more than ``OVERLAP_TOL_M``: what was seen contradicts the
     no-stacking assumption), or when the space the lift sweeps is not known free.
 
-    ASSUMPTION (the paper's): the object is an upright prism or cylinder, so a column it stands in holds it from
-    the floor to its flat top ``h`` and the lift sweeps only the space from ``h`` up by ``lift_m`` over its
-    columns. ``h`` lies between ``h_lo``, the highest surface point seen of the object
-    (:func:`footprint.seen_top_world`; or, if higher, the highest observed (optimistic) voxel centre less two
-    truncation distances and the free labels' lateral slack: such a centre lies that close behind a surface point
-    seen of the object), and ``h_hi``, the top of the object's plausible volume (:func:`volumes.plausible_volumes`, the
-    held volume the checker carries: pass the belief with the grasp-time cuts). Over every grid column of the
-    observed volume, the voxels from the higher of the column's plausible top and ``h_lo`` up to ``h_hi`` plus
-    ``lift_m`` (whole voxels), as whole cubes (their 8 corners), must not overlap any other object's plausible
-    volume (looked up in its own grid, as ``primitives.extraction_problem`` does) nor never-observed-free
-    workspace voxels other than this object's own volume. Below the column's plausible top is the held volume
-    itself; below ``h_lo``, where an observed column's voxel centres were seen free (a silhouette's sliver), is
-    the object itself or nothing it moves.
+    ASSUMPTION (the paper's): the object is an upright prism or cylinder, so a column it stands in holds it from the
+    floor to its flat top ``h`` and the lift sweeps only the space from ``h`` up by ``lift_m`` over its columns.
+    ``h`` lies between ``h_lo`` (:func:`convexity.top_lower_bound_m`: the highest surface point seen of the object,
+    or what its observed voxels say) and ``h_hi``, the top of the object's plausible volume
+    (:func:`volumes.plausible_volumes`, the held volume the checker carries: pass the belief with the grasp-time
+    cuts). Over every grid column of the observed volume, the voxels from the higher of the column's plausible top
+    and ``h_lo`` up to ``h_hi`` plus ``lift_m`` (whole voxels), as whole cubes (their 8 corners), must not overlap
+    any other object's plausible volume (looked up in its own grid, as ``primitives.extraction_problem`` does) nor
+    never-observed-free workspace voxels other than this object's own volume. Below the column's plausible top is
+    the held volume itself; below ``h_lo``, where an observed column's voxel centres were seen free (a silhouette's
+    sliver), is the object itself or nothing it moves.
     """
     T = np.asarray(belief.models.T_world_grid[slot], np.float64)
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
@@ -86,13 +82,8 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     g, cfg = belief.models.grid, belief.config
     if not opt.any():
         return "no observed volume"
-    layers = np.arange(g.shape[2])
     top = np.where(held.any(axis=2), held.shape[2] - 1 - np.argmax(held[:, :, ::-1], axis=2), -1)  # (X, Y)
-    z_of = lambda k: T[2, 3] + g.origin_m[2] + (k + 0.5) * g.voxel_m  # noqa: E731  world z of a layer's centre
-    h_lo = max(  # the highest surface point seen (exact), or what the observed voxels say
-        observed.seen_top_world(belief.models, slot) - SEEN_TOP_TOL_M,
-        z_of(layers[opt.any(axis=(0, 1))].max()) - 2 * cfg.trunc_m - cfg.free_lateral_m,
-    )
+    h_lo = convexity.top_lower_bound_m(belief.models, slot, cfg.trunc_m, cfg.free_lateral_m)
     k_lo = int(np.floor((h_lo - T[2, 3] - g.origin_m[2]) / g.voxel_m))  # the layer holding h_lo
     k_hi = int(top.max()) + math.ceil(lift_m / g.voxel_m - 1e-9)
     cols = np.argwhere(opt.any(axis=2))
