@@ -203,3 +203,30 @@ def test_an_impossible_goal_fails_within_the_time_limit(scene, limit_s):
     assert islands.calls > 100  # it did search
     assert elapsed < limit_s + 0.5, elapsed  # the limit bounds the whole call, simplification included
     assert r.timings_s["total"] <= elapsed
+
+
+def test_straight_line_is_taken_only_when_every_waypoint_is_free(scene):
+    world, _, checker, kin, planner, _, _, q_pre = scene
+    rng = np.random.default_rng(0)
+    lo, hi = world.robot.q_low, world.robot.q_high
+    free_qs = [q for q in rng.uniform(lo, hi, size=(400, 7)) if checker.is_free(q)][:24]
+    assert len(free_qs) >= 12
+    outcomes = set()
+    for a, b in zip(free_qs[::2], free_qs[1::2]):
+        line = planner.straight(a, b)
+        oracle = planner.densify(np.vstack([a, b]))
+        all_free = bool(np.asarray(checker.check(oracle).free).all())
+        assert (line is not None) == all_free
+        if line is not None:
+            np.testing.assert_array_equal(line, oracle)
+            assert_dense(kin, line)
+        outcomes.add(line is not None)
+    assert outcomes == {True, False}  # both kinds of line among the pairs
+    # plan() returns the free straight line without RRTConnect; with try_straight off it plans.
+    q_home = world.robot.q_home
+    if planner.straight(q_home, q_pre) is not None:
+        r = planner.plan(q_home, q_pre, seed=0)
+        assert r.ok and r.attempts == 0 and r.timings_s["plan"] == 0.0
+        np.testing.assert_array_equal(r.path, planner.densify(np.vstack([q_home, q_pre])))
+    rrt = MotionPlanner(world.robot, checker, kin, try_straight=False).plan(q_home, q_pre, seed=0)
+    assert rrt.ok and rrt.attempts >= 1 and rrt.timings_s["straight"] == 0.0

@@ -32,6 +32,8 @@ ou.setLogLevel(ou.LogLevel.LOG_NONE)
 #: Dense-path step bounds: a hair under the world's 1 degree per joint and 1 cm of tcp travel.
 MAX_JOINT_STEP_RAD = math.radians(1.0) * 0.98
 MAX_TCP_STEP_M = 0.01 * 0.98
+#: Waypoints of a straight joint line probed by the fast checker (coarse to fine) before its batched check.
+STRAIGHT_PROBES = 16
 #: Margin of :meth:`MotionPlanner.densify`'s tcp bound for the difference of two FK implementations, metres.
 FK_HAIR_M = 1e-6
 
@@ -81,6 +83,9 @@ class MotionPlanner:
       simplify_steps: iterations of each of OMPL's vertex reduction and partial shortcutting (fixed
         counts, not time: reproducible).
       max_joint_step_rad, max_tcp_step_m: bounds of the dense path's steps.
+      try_straight: first try the straight joint-space line from start to goal (densified and checked like any
+        path; up to ``STRAIGHT_PROBES`` of its waypoints by the fast checker first, so that a blocked line costs
+        little) and return it when free; RRTConnect only when it is not.
     """
 
     def __init__(
@@ -94,12 +99,14 @@ class MotionPlanner:
         simplify_steps: int = 40,
         max_joint_step_rad: float = MAX_JOINT_STEP_RAD,
         max_tcp_step_m: float = MAX_TCP_STEP_M,
+        try_straight: bool = True,
     ):
         self.robot, self.checker, self.kin = robot, checker, kinematics
         self.max_attempts, self.resolution, self.simplify_steps = int(max_attempts), float(resolution), simplify_steps
         self.max_joint_step_rad, self.max_tcp_step_m = float(max_joint_step_rad), float(max_tcp_step_m)
         self.q_low, self.q_high = np.asarray(robot.q_low, np.float64), np.asarray(robot.q_high, np.float64)
         self.dof = robot.dof
+        self.try_straight = bool(try_straight)
 
     # ------------------------------------------------------------------ helpers
 
@@ -161,6 +168,19 @@ class MotionPlanner:
 
     # ------------------------------------------------------------------ joint space
 
+    def straight(self, q_start: np.ndarray, q_goal: np.ndarray) -> np.ndarray | None:
+        """The dense straight joint line from ``q_start`` to ``q_goal`` ((7,) each, radians) if every waypoint is
+        free (:meth:`recheck`), else None. Up to ``STRAIGHT_PROBES`` waypoints spread along the line are tried
+        with the fast checker first (never free where the batched check collides), so a blocked line is
+        usually rejected after a few of them."""
+        dq = q_goal - q_start
+        n = max(1, math.ceil(float(np.max(np.abs(dq))) / self.max_joint_step_rad))
+        for k in _coarse_to_fine(n + 1, STRAIGHT_PROBES):  # points of the line, as densify would space them
+            if not self.checker.is_free_fast(q_start + dq * (k / n)):
+                return None
+        dense = self.densify(np.vstack([q_start, q_goal]))
+        return dense if np.asarray(self.checker.check(dense).free).all() else None
+
     def _setup(self, seed: int, resolution: float) -> og.SimpleSetup:
         ou.RNG.setSeed(int(seed) % (2**31 - 2) + 1)  # before any OMPL object that samples
         space = ob.RealVectorStateSpace(self.dof)
@@ -186,14 +206,15 @@ class MotionPlanner:
     def plan(self, q_start, q_goal, *, time_limit_s: float = 1.0, seed: int = 0) -> MotionResult:
         """A dense, re-checked free joint path from ``q_start`` to ``q_goal`` (each (7,), radians).
 
-        RRTConnect (planning time bounded by what is left of ``time_limit_s``), deterministic
+        The straight joint line when it is free (``try_straight``; ``attempts`` 0, ``timings_s["straight"]``),
+        else RRTConnect (planning time bounded by what is left of ``time_limit_s``), deterministic
         simplification, :meth:`densify` and a batched check; on a re-check collision, retry with the
         next seed and half the resolution, up to ``max_attempts``. The same seed gives the same path
         whenever the planner finishes within its time. Never raises for unreachable goals: see ``status``.
         """
         t0 = time.perf_counter()
         qs, qg = self._q(q_start, "q_start"), self._q(q_goal, "q_goal")
-        timings = {"plan": 0.0, "simplify": 0.0, "recheck": 0.0}
+        timings = {"straight": 0.0, "plan": 0.0, "simplify": 0.0, "recheck": 0.0}
 
         def done(path, status, reason="", attempts=0) -> MotionResult:
             timings["total"] = time.perf_counter() - t0
@@ -204,6 +225,12 @@ class MotionPlanner:
             if problem:
                 return done(None, status, f"{name} configuration {problem}")
         deadline = t0 + float(time_limit_s)
+        if self.try_straight and time.perf_counter() < deadline:
+            t = time.perf_counter()
+            line = self.straight(qs, qg)
+            timings["straight"] = time.perf_counter() - t
+            if line is not None:
+                return done(line, "ok", "", 0)
         reason = "no attempt within the time limit"
         status = "no_path"
         attempt = 0
@@ -297,6 +324,18 @@ class MotionPlanner:
                 None, "recheck_failed", f"{int((~free).sum())} of {len(dense)} waypoints collide, first {first}"
             )
         return done(dense, "ok")
+
+
+def _coarse_to_fine(n: int, k: int) -> list[int]:
+    """Up to ``k`` distinct indices of ``range(n)``: the middle first, then the quarter points, and so on."""
+    out, seen, step = [], set(), 1 << max(0, (n - 1).bit_length())
+    while step >= 1 and len(out) < k:
+        for i in range(step // 2 if step > 1 else 0, n, step):
+            if i not in seen and len(out) < k:
+                seen.add(i)
+                out.append(i)
+        step //= 2
+    return out
 
 
 def _log_rotation(R: np.ndarray) -> tuple[np.ndarray, float]:
