@@ -117,14 +117,24 @@ class Chain:
         return self.approach[0]
 
 
-def family(ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None) -> np.ndarray | None:
+def family(
+    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None, T_via=None
+) -> np.ndarray | None:
     """The end configuration of :func:`family_chain` (None if there is none)."""
-    chain = family_chain(ctx, T_lift, T_out, T_touch, T_end, n_seeds, end_walk_free)
+    chain = family_chain(ctx, T_lift, T_out, T_touch, T_end, n_seeds, end_walk_free, T_via=T_via)
     return None if chain is None else chain.q_end
 
 
 def family_chain(
-    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None, lift_too: bool = False
+    ctx: Planner,
+    T_lift,
+    T_out,
+    T_touch,
+    T_end,
+    n_seeds: int = 160,
+    end_walk_free=None,
+    lift_too: bool = False,
+    T_via=None,
 ) -> Chain | None:
     """A chain end -> touch -> lift -> out whose end configuration at ``T_end`` is free under the checker as
     configured, which is kinematically continuous and whose lift -> out walk keeps the robot clear of the shelf
@@ -137,18 +147,19 @@ def family_chain(
     is checked under the approach's checker).
 
     ``n_seeds`` random IK seeds in all, in two batches: :data:`FIRST_SEEDS_FRACTION` of them, then (only if
-    that batch gave no family) the rest."""
+    that batch gave no family) the rest. ``T_via``: the lift -> out line goes through this pose (two straight
+    lines, lift -> via -> out: a placement carried higher than its lift, :func:`place_poses`)."""
     first = max(1, int(round(FIRST_SEEDS_FRACTION * n_seeds)))
     for n in (first, n_seeds - first):
         if n > 0:
-            chain = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free, lift_too)
+            chain = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free, lift_too, T_via)
             if chain is not None:
                 return chain
     return None
 
 
 def _family_batch(
-    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free, lift_too: bool = False
+    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free, lift_too: bool = False, T_via=None
 ) -> Chain | None:
     """:func:`family_chain` from one batch of ``n_seeds`` random seeds."""
     kin = ctx.kin
@@ -156,8 +167,11 @@ def _family_batch(
     with ctx.timed("ik"):
         ik = kin.ik(np.repeat(T_lift[None], n_seeds, 0), q_seed=seeds, restarts=0, max_iterations=200)
     q_lift = ik.q[ik.ok]
-    out, ok = walk(ctx, q_lift, T_lift, T_out)
+    out, ok = walk(ctx, q_lift, T_lift, T_out if T_via is None else T_via)
     q_lift, out = q_lift[ok], out[ok]
+    if T_via is not None:  # on from the via pose to the out pose
+        rest, ok = walk(ctx, out[:, -1], T_via, T_out)
+        q_lift, out = q_lift[ok], np.concatenate([out, rest], axis=1)[ok]
     touch, ok = walk(ctx, q_lift, T_lift, T_touch)
     q_lift, out, touch = q_lift[ok], out[ok], touch[ok]
     end, ok = walk(ctx, touch[:, -1], T_touch, T_end)
@@ -396,8 +410,13 @@ class PlaceGoal:
 
     Attributes:
       T_world_grid: the held grid's pose at rest at the placement; T_rest: the tcp there; T_lift: lifted by
-        ``lift_m``; T_out: pulled out of the shelf along -x; T_retreat: the tcp backed off along its axis.
+        ``lift_m``; T_out: pulled out of the shelf along -x (from ``T_carry`` if there is one); T_retreat: the
+        tcp backed off along its axis.
       q_end: a configuration at ``T_retreat`` from which retreat, lowering and insertion are continuous.
+      T_carry: None (the object is carried in at its lift), or the tcp lifted by ``carry_m`` (more than
+        ``lift_m``) above the rest: the object is carried in at that height, over lower objects, and lowered
+        onto its lift straight down.
+      carry_m: the carry's lift above the rest, metres (None: ``lift_m``).
     """
 
     T_world_grid: np.ndarray
@@ -406,19 +425,40 @@ class PlaceGoal:
     T_out: np.ndarray
     T_retreat: np.ndarray
     q_end: np.ndarray
+    T_carry: np.ndarray | None = None
+    carry_m: float | None = None
+
+    def lines(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The straight tcp lines from the lift out of the shelf, in walking order: lift -> out, or lift ->
+        carry -> out."""
+        if self.T_carry is None:
+            return [(self.T_lift, self.T_out)]
+        return [(self.T_lift, self.T_carry), (self.T_carry, self.T_out)]
 
 
-def place_poses(b: Belief, slot: int, T_world_grid, T_tcp_grid, cfg: GraspConfig) -> PlaceGoal:
+def place_poses(
+    b: Belief, slot: int, T_world_grid, T_tcp_grid, cfg: GraspConfig, carry_m: float | None = None
+) -> PlaceGoal:
     """The tcp poses of setting ``slot`` down with its grid at ``T_world_grid`` and the grasp ``T_tcp_grid``
-    (``q_end`` None: the caller finds the IK family, :func:`family`)."""
+    (``q_end`` None: the caller finds the IK family, :func:`family`). ``carry_m`` (metres, more than ``lift_m``):
+    carried in that high above the rest (``PlaceGoal.T_carry``); None: at the lift."""
     T_rest = np.asarray(T_world_grid, np.float64) @ np.linalg.inv(T_tcp_grid)
     T_lift = T_rest.copy()
     T_lift[2, 3] += cfg.lift_m
-    T_out = T_lift.copy()
-    T_out[0, 3] -= out_distance(b, slot, cfg.out_margin_m, T_lift @ T_tcp_grid)
+    T_carry = None
+    if carry_m is not None:
+        if not carry_m > cfg.lift_m:
+            raise ValueError(f"carry_m: must exceed lift_m = {cfg.lift_m} m, got {carry_m}")
+        T_carry = T_rest.copy()
+        T_carry[2, 3] += carry_m
+    T_in = T_lift if T_carry is None else T_carry
+    T_out = T_in.copy()
+    T_out[0, 3] -= out_distance(b, slot, cfg.out_margin_m, T_in @ T_tcp_grid)
     T_retreat = T_rest.copy()
     T_retreat[:3, 3] -= cfg.pregrasp_m * T_rest[:3, 2]
-    return PlaceGoal(np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, None)
+    return PlaceGoal(
+        np.asarray(T_world_grid, np.float64), T_rest, T_lift, T_out, T_retreat, None, T_carry, carry_m
+    )  # fmt: skip
 
 
 def placement_end(ctx: Planner, j: int, goal: PlaceGoal, n_seeds: int) -> np.ndarray | None:
@@ -429,7 +469,10 @@ def placement_end(ctx: Planner, j: int, goal: PlaceGoal, n_seeds: int) -> np.nda
     b = ctx.belief
     retreat_free = touch_filter(ctx, set_grid_pose(b, j, goal.T_world_grid), j, b)
     ctx.checker.update(b)
-    return family(ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free)
+    return family(
+        ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free,
+        T_via=goal.T_carry,
+    )  # fmt: skip
 
 
 def touch_filter(ctx: Planner, b_touch: Belief, slot: int, b_after: Belief):
@@ -449,9 +492,10 @@ def touch_filter(ctx: Planner, b_touch: Belief, slot: int, b_after: Belief):
 
 def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     """Holding an object out of the shelf: carry it to ``goal.T_out`` (planned with the held checker), insert it
-    straight along +x, lower and detach it, retreat along the tool axis. "" or why not (the message says
-    whether the object is still held). The belief's grid pose of the object is its placed pose.
-    :func:`primitives.rest_problem` must hold at the placement (with ``ctx.floor_band_m``)."""
+    straight along +x (at its carry height, then straight down to its lift, when ``goal.T_carry`` is set; the
+    whole insertion is checked with the held checker), lower and detach it, retreat along the tool axis. "" or
+    why not (the message says whether the object is still held). The belief's grid pose of the object is its
+    placed pose. :func:`primitives.rest_problem` must hold at the placement (with ``ctx.floor_band_m``)."""
     i = ctx.held_slot
     kin = ctx.kin
     why = rest_problem(ctx.belief, i, goal.T_world_grid, ctx.floor_band_m)
@@ -462,13 +506,13 @@ def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     # the lowering and the retreat stay on the configurations the family was chosen for.
     q = goal.q_end[None]
     lines = []
-    for T0, T1 in ((goal.T_retreat, goal.T_rest), (goal.T_rest, goal.T_lift), (goal.T_lift, goal.T_out)):
+    for T0, T1 in [(goal.T_retreat, goal.T_rest), (goal.T_rest, goal.T_lift)] + goal.lines():
         path, ok = walk(ctx, q, T0, T1)
         if not ok[0]:
             return "the placement's IK family broke (object still held)"
         lines.append(np.vstack([q, path[0]]))
         q = path[:, -1]
-    back_up, up, out = lines
+    back_up, up, out = lines[0], lines[1], np.vstack([lines[2]] + [x[1:] for x in lines[3:]])
     ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
     why = _plan_and_go(ctx, out[-1], "to the placement", f"carry {i}")
     if why:

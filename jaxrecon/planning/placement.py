@@ -55,7 +55,7 @@ def _dilate2d(mask: jax.Array, r: int) -> jax.Array:
     return mask
 
 
-@jax.jit(static_argnames=("wall_cells", "front_cells", "clearance_cells", "low_layers"))
+@jax.jit(static_argnames=("wall_cells", "front_cells", "clearance_cells", "low_layers", "above_layer"))
 def _collision_map(
     net_occluded: jax.Array,
     cons_ws: jax.Array,
@@ -65,12 +65,13 @@ def _collision_map(
     front_cells: int,
     clearance_cells: int,
     low_layers: int,
+    above_layer: int = 0,
 ) -> jax.Array:
     X, Y, Z = net_occluded.shape
     others = jnp.arange(cons_ws.shape[0]) != exclude_slot
     occluded = net_occluded & (jnp.arange(Z) >= low_layers)
     blocked3 = occluded | jnp.any(cons_ws & others[:, None, None, None], axis=0) | jnp.any(extra, axis=0)
-    blocked = jnp.any(blocked3, axis=2)  # (X, Y): a column is blocked if any voxel in it is
+    blocked = jnp.any(blocked3[:, :, above_layer:], axis=2)  # (X, Y): a column is blocked if any voxel in it is
     if clearance_cells:
         blocked = _dilate2d(blocked, clearance_cells)
     i, j = jnp.arange(X)[:, None], jnp.arange(Y)[None, :]
@@ -86,6 +87,7 @@ def collision_map(
     front_margin_m: float = 0.0,
     clearance_m: float = 0.0,
     hidden_min_height_m: float = 0.0,
+    above_m: float = 0.0,
 ) -> jax.Array:
     """(X, Y) bool map of the shelf floor on the workspace grid's (x, y): True = blocked column.
 
@@ -105,6 +107,9 @@ def collision_map(
         are ignored (default 0: none). Safe when every hidden object reaches at least this height in
         each column it occupies (upright boxes and cylinders at least this tall); it stops a thin
         never-observed-free floor layer (a perception artefact at grazing view) from blocking rows.
+      above_m: only voxels reaching above this height over the workspace grid's bottom block a column (default 0: every
+        voxel): the map of what blocks an object carried with its bottom that high (less ``clearance_m``, which
+        the caller subtracts; the layers are whole voxels, a voxel counting if any part of it is above).
 
     Raises:
       ShapeError: ``exclude_slot`` not a slot, or ``extra_occupied`` of the wrong shape.
@@ -119,6 +124,7 @@ def collision_map(
         front_margin_m=front_margin_m,
         clearance_m=clearance_m,
         hidden_min_height_m=hidden_min_height_m,
+        above_m=above_m,
     )
     for name, value in margins.items():
         if not (math.isfinite(value) and value >= 0):
@@ -145,6 +151,7 @@ def collision_map(
         _border_cells(front_margin_m, v),
         _border_cells(clearance_m, v),
         int(math.floor(hidden_min_height_m / v + 1e-9)),
+        int(math.floor(above_m / v)),  # no epsilon: a layer reaching a hair above counts
     )
 
 

@@ -4,7 +4,9 @@ the reconstructed ones to sampled placements; refuse when a blocker is not recon
 Per blocker (front-most first): the free placements come from one batched convolution of the blocker's
 conservative footprint at K yaws over a 2-D collision map of the floor (:mod:`jaxrecon.planning.placement`)
 that also blocks ``i``'s sweep volume, vision cone and conservative volume; a placement must be reachable by a
-straight push along +x from outside the shelf (every footprint along the way free too). Sampled placements are
+straight push along +x from outside the shelf (every footprint along the way free too); when none is, the
+object may be carried in higher (``RearrangeConfig.carry_m``), over objects lower than its bottom there, and
+lowered straight down onto the placement, if it fits under the ceiling. Sampled placements are
 validated by IK with the grasp the pick will use (a continuous family through insertion, lowering and retreat)
 before anything moves; then the blocker is picked, carried and set down (:mod:`jaxrecon.planning.grasping`),
 every motion planned and checked with the held object's conservative volume. All loops are bounded.
@@ -26,6 +28,7 @@ from jaxrecon.planning import placement
 from jaxrecon.planning.grasping import (
     GraspConfig,
     PlaceGoal,
+    cons_in_shelf,
     pick,
     place,
     place_poses,
@@ -38,6 +41,7 @@ from jaxrecon.planning.primitives import (
     PrimitiveResult,
     extraction_hits,
     grasp_point,
+    slot_points,
     tcp_pose,
     with_grasp_cuts,
     workspace_cons,
@@ -56,6 +60,9 @@ class RearrangeConfig(GraspConfig):
     clearance_m: float = 0.01  # obstacles grown by this much in the collision map
     wall_margin_m: float = 0.01  # floor border kept clear at the back and side walls
     goal_seeds: int = 48  # random IK seeds of a placement's family
+    #: Heights (metres above the rest) at which an object is carried in over lower objects when no placement is
+    #: reachable at its lift (:func:`carry_heights`, :attr:`grasping.PlaceGoal.T_carry`); () never.
+    carry_m: tuple = (0.04, 0.06, 0.08, 0.10, 0.12, 0.14)
 
 
 #: Radius (metres) of the tool's corridor kept clear for a pick: the suction cup's radius (12.5 mm) plus the
@@ -245,24 +252,39 @@ def _corridor_obstacles(belief: Belief, i: int, cons_ws, lift_m: float, corridor
 
 
 def reachable_placements(
-    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float = 0.0
-) -> np.ndarray:
+    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float = 0.0,
+    carry_m: float | None = None,
+) -> np.ndarray:  # fmt: skip
     """(K, X, Y) bool: the free placements (reference point on map cell (i, j) at ``cfg.yaws[k]``) of ``slot``
     whose footprint, pushed along -x out of the shelf, meets no blocked cell on the way.
 
     The collision map blocks every other object's conservative volume, never-observed-free space, ``avoid``
     ((X, Y, Z) workspace mask) and the wall margins, grown by ``clearance_m``. Cells in front of the opening
     count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the assumption of
-    :func:`volumes.floor_cleared` (the planner's ``floor_band_m``)."""
+    :func:`volumes.floor_cleared` (the planner's ``floor_band_m``).
+
+    ``carry_m`` (metres above the rest): the push is made that high (:attr:`grasping.PlaceGoal.T_carry`), so on
+    the way only what reaches above the carried object's bottom, less ``clearance_m``, blocks it (the same map
+    over those layers only); the placement's own cells stay free floor to top. None: at the rest's height, every
+    layer blocks (the object is carried at its lift, a hair above the rest)."""
     ws = belief.config.workspace
     belief = dataclasses.replace(
         belief, net_occluded=volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)
     )
-    cmap = np.asarray(
-        placement.collision_map(
-            belief, int(slot), jnp.asarray(avoid), wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m
-        )
-    )  # fmt: skip
+
+    def cmap_above(above_m: float) -> np.ndarray:
+        return np.asarray(
+            placement.collision_map(
+                belief, int(slot), jnp.asarray(avoid), wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m,
+                above_m=above_m,
+            )
+        )  # fmt: skip
+
+    cmap = cmap_above(0.0)
+    lane = cmap
+    if carry_m is not None:
+        bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
+        lane = cmap_above(max(0.0, bottom_m + carry_m - cfg.clearance_m - ws.origin_m[2]))
     kernels = placement.footprints(
         belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.conservative_in_shelf(belief)
     )
@@ -270,9 +292,17 @@ def reachable_placements(
     on_floor = np.asarray(placement.free_placements(cmap, kernels))
     # 2c + 1 free rows in front of the opening; the push starts at ext row c, the first whose kernel lies wholly
     # in ext (free_placements counts cells beyond the map as blocked); map row 0 is ext row 2c + 1.
-    ext = np.vstack([np.zeros((2 * c + 1, cmap.shape[1]), bool), cmap])
+    ext = np.vstack([np.zeros((2 * c + 1, lane.shape[1]), bool), lane])
     swept = np.logical_and.accumulate(np.asarray(placement.free_placements(ext, kernels))[:, c:], axis=1)
     return on_floor & swept[:, c + 1 :]
+
+
+def carry_heights(belief: Belief, slot: int, cfg: RearrangeConfig) -> list[float]:
+    """The carry heights of ``cfg.carry_m`` (metres above the rest) at which ``slot``'s volume, lifted, keeps
+    ``clearance_m`` below the workspace's top (the shelf's ceiling), lowest first."""
+    ws = belief.config.workspace
+    top_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].max()) + ws.voxel_m / 2
+    return sorted(h for h in cfg.carry_m if h > cfg.lift_m and top_m + h + cfg.clearance_m <= ws.high_m[2])
 
 
 def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig) -> tuple[PlaceGoal | None, str]:
@@ -285,13 +315,21 @@ def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid  # the grasp pick() will make
     with ctx.timed("pose_generation"):
         free = reachable_placements(b, j, avoid, cfg, ctx.floor_band_m)
+        carry = None
+        heights = carry_heights(b, j, cfg) if not free.any() else []
+        for h in heights:  # nothing reachable at the lift: carried higher, over lower objects
+            free = reachable_placements(b, j, avoid, cfg, ctx.floor_band_m, carry_m=h)
+            if free.any():
+                carry = h
+                break
         drawn = placement.sample_placements(
             jnp.asarray(free), cfg.samples, ctx.split_key(), np.asarray(cfg.yaws), b.config.workspace
         )
     if len(drawn) == 0:
-        return None, f"no free placement of object {j} ({int(free.sum())} free cells)"
+        tried = f"; none carried {', '.join(f'{h:.2f}' for h in heights)} m high either" if heights else ""
+        return None, f"no free placement of object {j} ({int(free.sum())} free cells{tried})"
     for x, y, yaw in drawn[: cfg.ik_tries]:
-        goal = place_poses(ctx.belief, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg)
+        goal = place_poses(ctx.belief, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg, carry)
         q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
         if q_end is not None:
             return dataclasses.replace(goal, q_end=q_end), ""
@@ -305,7 +343,9 @@ def move_object(ctx: Planner, j: int, goal: PlaceGoal, cfg: RearrangeConfig) -> 
     if p is None:
         return why + settle(ctx)
     ctx.sense()  # j's old place is in view now
-    goal = dataclasses.replace(place_poses(ctx.belief, j, goal.T_world_grid, ctx.T_tcp_grid, cfg), q_end=goal.q_end)
+    goal = dataclasses.replace(
+        place_poses(ctx.belief, j, goal.T_world_grid, ctx.T_tcp_grid, cfg, goal.carry_m), q_end=goal.q_end
+    )
     why = place(ctx, goal, cfg)
     if why and ctx.held_slot is not None:
         why = f"{why}; {recovery_note(put_back(ctx, p, cfg))}"
