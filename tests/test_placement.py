@@ -181,6 +181,17 @@ def test_collision_map_margins_and_extra_masks(scene):
     # Excluding a slot frees no column its conservative volume does not cover; hidden floor layers drop out.
     assert not (np.asarray(P.collision_map(belief, 1)) & ~base).any()
     assert not (np.asarray(P.collision_map(belief, -1, hidden_min_height_m=0.05)) & ~base).any()
+    # above_m: only voxels reaching above that height block (layer 25 spans 0.25-0.26 m over the grid's bottom).
+    assert ws.origin_m[2] == 0.0 and ws.voxel_m == 0.01
+    np.testing.assert_array_equal(np.asarray(P.collision_map(belief, -1, extra, above_m=0.0)), with_extra)
+    assert np.asarray(P.collision_map(belief, -1, extra, above_m=0.255))[3:6, 40:44].all()
+    high = np.asarray(P.collision_map(belief, -1, extra, above_m=0.265))
+    assert not high[3:6, 40:44].any() and not (high & ~base).any()
+    maps = [np.asarray(P.collision_map(belief, -1, above_m=h)) for h in (0.0, 0.04, 0.08, 0.12, 0.2)]
+    assert all(not (b & ~a).any() for a, b in zip(maps, maps[1:]))  # higher: never more blocked
+    assert maps[0].sum() > maps[2].sum()  # the objects (9-15 cm) and their shadows stop blocking
+    with pytest.raises(ValueError, match="above_m"):
+        P.collision_map(belief, -1, above_m=-0.01)
     with pytest.raises(ShapeError, match="extra_occupied"):
         P.collision_map(belief, -1, extra_occupied=extra[:, :, :5])
     with pytest.raises(ShapeError, match="exclude_slot"):

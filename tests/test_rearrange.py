@@ -11,7 +11,7 @@ import pytest
 
 from jaxrecon.perception import order
 from jaxrecon.perception.grid import VoxelGrid
-from jaxrecon.planning.primitives import Planner, rearrange, reconstruct
+from jaxrecon.planning.primitives import Planner, rearrange, reconstruct, slot_points
 from jaxrecon.planning.rearrange import RearrangeConfig, blockers, reachable_placements, sweep_and_cone
 from sims.geometry import points_inside
 from sims.instances import Instance, ObjectSpec
@@ -265,3 +265,70 @@ def test_a_refused_lowering_retracts_out_of_the_shelf_and_puts_the_object_back(p
         assert world.audit.collisions == []
         assert world.held is None and ctx.held_slot is None
         assert np.allclose(world.truth.object_poses()[0][:3, 3], front.position, atol=2e-3)  # where it stood
+
+
+def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_that_clears_it(paper):
+    """With a (pretend) 6 cm wall across the whole opening, no placement is reachable
+    at the lift; carried higher, the push lane only meets what reaches above the carried bottom. The placement
+    plan takes the lowest of ``carry_m`` that clears the wall (8 cm: its bottom less the 1 cm clearance above the
+    wall's top layer), every reachable placement's push is clear in that lane's map (a reference walk), and the
+    move executes the carry with zero ground-truth collisions, the object set down where planned."""
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning import placement
+    from jaxrecon.planning.rearrange import carry_heights, move_object, plan_placement
+
+    front = ObjectSpec("box", (0.06, 0.0, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+    instance = Instance(name="one-box", n_objects=1, level=1, objects=(front,))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        b = ctx.belief
+        j = int(np.flatnonzero(np.asarray(b.models.label) >= 0)[0])
+        ctx.belief = b = dataclasses.replace(b, status=order.mark_reconstructed(b.status, j))
+        ws = b.config.workspace
+        wall = np.zeros(ws.shape, bool)
+        wall[:3, :, :6] = True  # rows 0-2 (x < 3 cm), every column, 0-6 cm high
+        cfg = RearrangeConfig()
+        assert not reachable_placements(b, j, wall, cfg, ctx.floor_band_m).any()
+        assert carry_heights(b, j, cfg) == list(cfg.carry_m)  # 12 cm + 14 cm + 1 cm fits under the 30 cm ceiling
+        low = [h for h in (0.04, 0.06) if reachable_placements(b, j, wall, cfg, ctx.floor_band_m, carry_m=h).any()]
+        assert low == []
+        free = reachable_placements(b, j, wall, cfg, ctx.floor_band_m, carry_m=0.08)
+        assert free.any()
+        # Reference walk: the final kernel clears the full map, every kernel on the way in clears the lane's map.
+        cleared = dataclasses.replace(
+            b, net_occluded=volumes.floor_cleared(b.net_occluded, ctx.floor_band_m, ws.voxel_m)
+        )
+        kw = dict(wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m)
+        cmap = np.asarray(placement.collision_map(cleared, j, wall, **kw))
+        bottom = float(slot_points(b, j, _cons(b)[j])[:, 2].min()) - ws.voxel_m / 2  # the held volume's bottom
+        lane = np.asarray(placement.collision_map(cleared, j, wall, above_m=bottom + 0.08 - cfg.clearance_m, **kw))
+        assert not lane[:3, 10:30].any() and cmap[:3].all()  # the wall's top layer (5-6 cm) is below the lane's
+        kernels = np.asarray(placement.footprints(b.models, j, np.asarray(cfg.yaws), masks=_cons(b)))
+        c = (kernels.shape[1] - 1) // 2
+        X, Y = cmap.shape
+
+        def covers(m, k, i, jj, final):
+            for a, bb in zip(*np.nonzero(kernels[k])):
+                p, q = i + a - c, jj + bb - c
+                if not 0 <= q < Y or p >= X or (p < 0 and final) or (p >= 0 and m[p, q]):
+                    return True
+            return False
+
+        cells = np.argwhere(free)
+        for k, i, jj in cells[np.random.default_rng(0).choice(len(cells), size=min(15, len(cells)), replace=False)]:
+            assert not covers(cmap, k, i, jj, True)
+            assert not any(covers(lane, k, i2, jj, False) for i2 in range(-c - 1, i))
+        goal, why = plan_placement(ctx, j, wall, cfg)
+        assert goal is not None, why
+        assert goal.carry_m == 0.08 and goal.T_carry is not None
+        np.testing.assert_allclose(goal.T_carry[2, 3] - goal.T_rest[2, 3], 0.08)
+        np.testing.assert_allclose(goal.T_out[2, 3], goal.T_carry[2, 3])
+        before = world.truth.object_poses()[0]
+        z0 = before[2, 3]
+        expected = goal.T_world_grid @ np.linalg.inv(np.asarray(b.models.T_world_grid[j], np.float64)) @ before
+        why = move_object(ctx, j, goal, cfg)
+        assert why == "", why
+        assert world.audit.collisions == [] and world.held is None
+        now = world.truth.object_poses()[0]
+        np.testing.assert_allclose(now[:3, 3], expected[:3, 3], atol=3e-3)  # where planned, within IK error
+        assert abs(now[2, 3] - z0) < 2e-3  # set down on the floor
