@@ -125,12 +125,13 @@ def _bucket(n: int) -> int:
 def excluded_columns(
     models: ObjectModels,
     slot: int,
-    free: np.ndarray,
+    free: np.ndarray | None,
     workspace: VoxelGrid,
     free_lateral_m: float,
     trunc_m: float,
     columns: np.ndarray | None = None,
     edge_only: bool = True,
+    use_others: bool = True,
 ) -> np.ndarray:
     """(X, Y) bool: the columns of ``slot``'s grid that hold no part of its object (module docs), for an upright
     grid of a slot that never moved; all False when nothing can be said (fewer than 2 footprint points, no
@@ -139,13 +140,16 @@ def excluded_columns(
     Args:
       models: the object models (footprints, grid poses, TSDFs).
       slot: the slot.
-      free: (Xw, Yw, Zw) bool, the workspace voxels observed free (in any frame; ``~belief.net_occluded``).
+      free: (Xw, Yw, Zw) bool, the workspace voxels observed free (in any frame; ``~belief.net_occluded``), for a
+        slot that never moved; or None: the slot's own grid voxels observed free (``weight > 0``, ``tsdf > 0``:
+        some observation saw the voxel in front of a surface), which ride with the object (:func:`own_free_xy`).
       workspace: the workspace grid (world frame).
       free_lateral_m: the free labels' lateral slack (``PerceptionConfig.free_lateral_m``), metres.
       trunc_m: the TSDF truncation distance, metres.
       columns: optional (X, Y) bool, the only columns to look at (e.g. those with volume left); others False.
       edge_only: use only the workspace columns (with a free voxel low enough) on the edge of that free set (a
         4-neighbour without one); the disks inside it rarely add a column and cost the most.
+      use_others: also the other objects' footprints (their relative poses must be the true ones).
 
     Free centres below :func:`top_lower_bound_m` less ``free_lateral_m`` count (the point their pixel saw free is
     within that of them, so below the object's top).
@@ -169,16 +173,16 @@ def excluded_columns(
     local = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
     corners = local @ T[:2, :2].T + T[:2, 3]
     lo, hi = corners.min(axis=0) - free_lateral_m, corners.max(axis=0) + free_lateral_m
-    wo, wv = np.asarray(workspace.origin_m), workspace.voxel_m
-    low = wo[2] + (np.arange(workspace.shape[2]) + 0.5) * wv <= z_max
-    cols = np.asarray(free)[:, :, low].any(axis=2)  # (Xw, Yw): a free centre low enough in the column
-    if edge_only:
-        pad = np.pad(cols, 1)
-        cols = cols & ~(pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:])
-    xy = wo[:2] + (np.argwhere(cols) + 0.5) * wv
+    if free is None:
+        xy = own_free_xy(models, slot, z_max, trunc_m, free_lateral_m, edge_only)
+    else:
+        wo, wv = np.asarray(workspace.origin_m), workspace.voxel_m
+        low = wo[2] + (np.arange(workspace.shape[2]) + 0.5) * wv <= z_max
+        cols = np.asarray(free)[:, :, low].any(axis=2)  # (Xw, Yw): a free centre low enough in the column
+        xy = wo[:2] + (np.argwhere(_edge(cols) if edge_only else cols) + 0.5) * wv
     disks = [xy[np.all((xy >= lo) & (xy <= hi), axis=1)]]
     radii = [np.full(len(disks[0]), free_lateral_m)]
-    others = _other_footprints(models, slot)
+    others = _other_footprints(models, slot) if use_others else []
     for pts in others:
         pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
         disks.append(pts)
@@ -210,6 +214,43 @@ def excluded_columns(
     inside = np.zeros(((X + 1) * (Y + 1), m), bool)
     inside[flat] = got[: len(flat)]
     return want & (out | _columns_of(inside.reshape(X + 1, Y + 1, m)))
+
+
+def _edge(cols: np.ndarray) -> np.ndarray:
+    """(X, Y) bool: the marked cells of ``cols`` with an unmarked (or off-grid) 4-neighbour."""
+    pad = np.pad(cols, 1)
+    return cols & ~(pad[:-2, 1:-1] & pad[2:, 1:-1] & pad[1:-1, :-2] & pad[1:-1, 2:])
+
+
+def own_free_xy(
+    models: ObjectModels, slot: int, z_max: float, trunc_m: float, free_lateral_m: float, edge_only: bool = True
+) -> np.ndarray:
+    """(N, 2) world xy of the columns of ``slot``'s (upright) grid with a voxel observed free between the object's
+    bottom and ``z_max`` (world z, metres), each the centre of a disk of radius ``free_lateral_m`` that holds a
+    point outside the object's projection.
+
+    A voxel with ``weight > 0`` and ``tsdf > 0`` had an observation with ``sdf > 0`` (the running average of
+    non-positive ones is not positive): the ray through its nearest pixel passed, at the voxel's camera z, a free
+    point within the lateral slack of its centre, in the grid frame (the grid rides with the object; objects are
+    rigid). ASSUMPTION: objects are seen no farther from the camera than the workspace's farthest point (they
+    stand in the shelf or are held in front of it), so the slack is at most ``free_lateral_m``. The bottom: the
+    object's lowest optimistic voxel centre lies within ``2 * trunc_m + free_lateral_m`` of a point of the object
+    (:func:`top_lower_bound_m`), so the bottom is at most that high; free centres at least ``free_lateral_m`` above
+    it and below ``z_max`` count. Frame-free: it holds while the object is carried."""
+    g = models.grid
+    T = np.asarray(models.T_world_grid[slot], np.float64)
+    weight, tsdf = np.asarray(models.weight[slot]), np.asarray(models.tsdf[slot])
+    opt = (weight > 0) & (tsdf <= 0)
+    z = T[2, 3] + g.origin_m[2] + (np.arange(g.shape[2]) + 0.5) * g.voxel_m  # upright: world z of each layer
+    layers = np.flatnonzero(opt.any(axis=(0, 1)))
+    if len(layers) == 0:
+        return np.zeros((0, 2))
+    bottom_max = z[layers.min()] + 2 * trunc_m + free_lateral_m
+    band = (z >= bottom_max + free_lateral_m) & (z <= z_max)
+    cols = ((weight > 0) & (tsdf > 0))[:, :, band].any(axis=2)
+    ij = np.argwhere(_edge(cols) if edge_only else cols)
+    local = np.asarray(g.origin_m[:2]) + (ij + 0.5) * g.voxel_m
+    return local @ T[:2, :2].T + T[:2, 3]
 
 
 def _columns_of(inside: np.ndarray) -> np.ndarray:

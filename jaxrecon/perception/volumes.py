@@ -411,19 +411,36 @@ def _plausible_volumes(belief: Belief) -> np.ndarray:
 def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
     """Clear (in place) from ``cons`` (n_max, X, Y, Z) the grid columns that their object cannot reach
     (:func:`convexity.excluded_columns`; ASSUMPTION: upright convex objects on the floor that do not stack, the
-    paper's), for never-moved, unreconstructed slots (a reconstructed object has no unseen part left to cut)."""
+    paper's): for never-moved, unreconstructed slots from the workspace's free space; for reconstructed slots
+    (moved or not) from their own grids' free voxels, whose never-observed back (sensing seldom shows the face
+    away from the tool) would otherwise stay in the volume to the grid's edge. The own-grid cut is a fact about the
+    object's shape in its grid frame (objects are rigid; the grid's z is their upright axis), so a carried grid,
+    tilted within the IK's tolerance, is cut as if upright, without the other objects' footprints (whose poses
+    relative to it then mean nothing)."""
     active = np.asarray(belief.models.label) >= 0
     codes = np.asarray(order.status_codes(belief.status))
-    todo = active & ~np.asarray(belief.moved) & (codes < order.RECONSTRUCTED)  # reconstructed: nothing unseen
-    todo = [int(s) for s in np.flatnonzero(todo) if cons[s].any()]
+    weight = np.asarray(belief.models.weight)
+    fixed = active & ~np.asarray(belief.moved) & (codes < order.RECONSTRUCTED)
+    own = active & (codes == order.RECONSTRUCTED)
+    todo = [int(s) for s in np.flatnonzero(fixed | own) if cons[s].any() and (fixed[s] or (weight[s] == 0).any())]
     if not todo:
         return
     cfg = belief.config
     free = ~np.asarray(belief.net_occluded)
     models = jax.tree.map(np.asarray, belief.models)  # numpy leaves: many small reads below
     for s in todo:
-        cols = cons[s].any(axis=2)
-        cut = convexity.excluded_columns(models, s, free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols)
+        unseen = cons[s] & (weight[s] == 0) if own[s] else cons[s]  # a reconstructed slot: only its unseen part
+        cols = unseen.any(axis=2)
+        if not cols.any():
+            continue
+        m_s, upright = models, np.allclose(models.T_world_grid[s, :3, 2], [0, 0, 1], atol=1e-6)
+        if own[s] and not upright:  # held, tilted within the IK's tolerance: the grid frame, upright, alone
+            T = np.array(models.T_world_grid)
+            T[s, :3, :3] = np.eye(3)
+            m_s = dataclasses.replace(models, T_world_grid=T)
+        cut = convexity.excluded_columns(
+            m_s, s, None if own[s] else free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols, use_others=upright
+        )
         cons[s] &= ~cut[:, :, None]
 
 

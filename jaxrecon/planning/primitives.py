@@ -445,10 +445,11 @@ def _grid_lookup(belief: Belief, slot: int, mask: np.ndarray, pts: np.ndarray) -
 
 def rest_problem(belief: Belief, slot: int, T_world_grid: np.ndarray, floor_band_m: float = 0.0) -> str:
     """Why setting ``slot`` down with its grid at ``T_world_grid`` would put it into unsafe space, or "": its
-    conservative voxels there must lie at least one voxel away from every other object's conservative volume and
-    from never-observed-free space (other than its own current volume; the floor band cleared as in
-    :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption)."""
-    cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
+    plausible voxels there (:func:`volumes.plausible_volumes`: the conservative volume cut to where the object can
+    be) must lie at least one voxel away from every other object's volume and from never-observed-free space
+    (other than its own current volume; the floor band cleared as in :func:`volumes.floor_cleared` with
+    ``floor_band_m``, an assumption)."""
+    cons = volumes.plausible_volumes(belief)[slot]
     pts = slot_points(belief, slot, cons, T_world_grid)
     if len(pts) == 0:
         return "no conservative volume"

@@ -286,7 +286,7 @@ def reachable_placements(
         bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
         lane = cmap_above(max(0.0, bottom_m + carry_m - cfg.clearance_m - ws.origin_m[2]))
     kernels = placement.footprints(
-        belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.conservative_in_shelf(belief)
+        belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief)
     )
     c = (kernels.shape[1] - 1) // 2
     on_floor = np.asarray(placement.free_placements(cmap, kernels))
