@@ -134,3 +134,43 @@ def test_cut_columns_hold_no_part_of_their_object(paper, name):
             assert not cut[idx[ins, 0], idx[ins, 1]].any(), (name, int(s))
             cleared += int((np.asarray(volumes.conservative_in_shelf(b))[s] & cut[:, :, None]).sum())
         assert cleared > 1000
+
+
+def test_a_reconstructed_objects_own_free_voxels_cut_its_unseen_back_soundly(paper):
+    """A tall thin box, reconstructed (sensed while held, put back): here sensing leaves the face away from the tool
+    unseen, so its conservative volume reaches to the grid's edge behind it. Its own grid's free voxels cut that
+    back: no true interior point lies in a cut column, the plausible volume ends within 2 voxels of the true back
+    face while the conservative one runs several centimetres further, and a grid tilted within the IK's tolerance
+    (as when carried) gets the same volume."""
+    from jaxrecon.perception import order
+    from jaxrecon.planning.primitives import Planner, reconstruct, slot_points
+    from sims.instances import Instance, ObjectSpec
+
+    box = ObjectSpec("box", (0.056, -0.131, 0.076), 0.0, size=(0.04, 0.05, 0.15))
+    with World(Instance(name="thin", n_objects=1, level=1, objects=(box,)), paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        s = int(np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)[0])
+        r = reconstruct(ctx, s)
+        assert r.status == "ok", r.reason
+        b = ctx.belief
+        assert np.asarray(order.status_codes(b.status))[s] == order.RECONSTRUCTED
+        m, g, cfg = b.models, b.models.grid, b.config
+        cut = convexity.excluded_columns(m, s, None, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, None, False)
+        pts = world.truth.interior_points(int(np.asarray(m.label)[s]), 0.0)
+        T = np.asarray(m.T_world_grid[s], np.float64)
+        idx = np.floor(((pts - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
+        ins = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
+        assert ins.mean() > 0.99 and not cut[idx[ins, 0], idx[ins, 1]].any()
+        cons = np.asarray(volumes.conservative_in_shelf(b))[s]
+        plaus = volumes.plausible_volumes(b)[s]
+        back = float(box.position[0] + box.size[0] / 2)
+        cons_back = slot_points(b, s, cons)[:, 0].max()
+        plaus_back = slot_points(b, s, plaus)[:, 0].max()
+        assert cons_back > back + 0.03  # the unseen back, without the cut
+        assert back - g.voxel_m < plaus_back <= back + 2 * g.voxel_m
+        # Tilted by half a degree about x (the tcp's tolerance is 1 degree): the same volume.
+        c, sn = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
+        T_tilt = np.array(m.T_world_grid)
+        T_tilt[s, :3, :3] = T_tilt[s, :3, :3] @ np.array([[1, 0, 0], [0, c, -sn], [0, sn, c]], np.float32)
+        tilted = dataclasses.replace(b, models=dataclasses.replace(m, T_world_grid=jnp.asarray(T_tilt)))
+        np.testing.assert_array_equal(volumes.plausible_volumes(tilted)[s], plaus)
