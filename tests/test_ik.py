@@ -23,9 +23,16 @@ def robot(paper) -> RobotInfo:
     return World(paper.instances[0], shelf=paper.shelf, camera=paper.camera).robot
 
 
+@pytest.fixture(scope="module", params=kinematics.SOLVERS)
+def kin(robot: RobotInfo, request) -> RobotKinematics:
+    """Each IK solver in turn (the tests below hold for both)."""
+    return RobotKinematics(robot, solver=request.param)
+
+
 @pytest.fixture(scope="module")
-def kin(robot: RobotInfo) -> RobotKinematics:
-    return RobotKinematics(robot)
+def torch_kin(robot: RobotInfo) -> RobotKinematics:
+    """The pytorch-kinematics solver (whose options the fallback tests change)."""
+    return RobotKinematics(robot, solver="torch")
 
 
 def mujoco_tcp(robot: RobotInfo, q: np.ndarray) -> np.ndarray:
@@ -173,7 +180,8 @@ def crippled_first_pass(monkeypatch):
     monkeypatch.setattr(kinematics, "SOLVER_OPTIONS", {**kinematics.SOLVER_OPTIONS, "lm_damping": 1e4})
 
 
-def test_fallback_pass_solves_what_the_first_pass_leaves(robot, kin, crippled_first_pass, monkeypatch):
+def test_fallback_pass_solves_what_the_first_pass_leaves(robot, torch_kin, crippled_first_pass, monkeypatch):
+    kin = torch_kin
     T = shelf_targets(30, seed=4)
     res = kin.ik(T, robot.q_home, restarts=10)
     assert res.ok.mean() >= 0.97, res.ok.mean()
@@ -189,9 +197,10 @@ def test_fallback_pass_solves_what_the_first_pass_leaves(robot, kin, crippled_fi
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_two_passes_solve_every_target_the_robust_options_alone_solve(robot, kin, monkeypatch, seed):
+def test_two_passes_solve_every_target_the_robust_options_alone_solve(robot, torch_kin, monkeypatch, seed):
     """The fast first pass plus the fallback solve at least the targets that pytorch-kinematics' robust
     options (the fallback's, run on every target) solve, on fixed target and restart sets."""
+    kin = torch_kin
     T = shelf_targets(60, seed=seed)
     two = kin.ik(T, robot.q_home, restarts=3, rng_seed=seed)
     monkeypatch.setattr(kinematics, "SOLVER_OPTIONS", kinematics.FALLBACK_OPTIONS)
@@ -202,9 +211,26 @@ def test_two_passes_solve_every_target_the_robust_options_alone_solve(robot, kin
 
 
 def test_float64_solver_agrees(robot):
-    kin64 = RobotKinematics(robot, solver_dtype=torch.float64)
+    kin64 = RobotKinematics(robot, solver_dtype=torch.float64, solver="torch")
     assert kin64._solver_chain is kin64.chain
     T = shelf_targets(40, seed=5)
     res = kin64.ik(T, robot.q_home)
     assert res.ok.mean() >= 0.97, res.ok.mean()
     check_solutions(robot, res, T)
+
+
+def test_jax_solver_solves_what_the_torch_solver_solves_nearly_as_often(robot):
+    """On reachable poses (FK of random configurations) from the same random starts, the JAX solver's two passes
+    solve at least 95 % of what pytorch-kinematics' two passes solve, and unknown solvers are refused."""
+    rng = np.random.default_rng(7)
+    by = {}
+    T = mujoco_tcp(robot, rng.uniform(robot.q_low, robot.q_high, (48, 7)))
+    for solver in kinematics.SOLVERS:
+        kin = RobotKinematics(robot, solver=solver)
+        res = kin.ik(T, robot.q_home, restarts=3, rng_seed=2)
+        check_solutions(robot, res, T)
+        by[solver] = res.ok
+    assert by["torch"].mean() > 0.5
+    assert by["jax"].mean() >= 0.95 * by["torch"].mean(), (by["jax"].mean(), by["torch"].mean())
+    with pytest.raises(ValueError, match="solver"):
+        RobotKinematics(robot, solver="scipy")

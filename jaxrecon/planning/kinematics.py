@@ -1,16 +1,19 @@
-"""Batched forward and inverse kinematics of the arm's ``tcp``, with pytorch-kinematics.
+"""Batched forward and inverse kinematics of the arm's ``tcp``: FK with pytorch-kinematics, IK in JAX or torch.
 
 The chain is built from :attr:`RobotInfo.mjcf` (root body ``link0``, end frame the ``tcp`` site). A
 pytorch-kinematics serial chain is expressed in its root's frame, so the base pose ``T_world_base``
 (read from link0's placement in the MJCF) is applied here: every pose in this module's API is in the
 WORLD (= shelf) frame. Metres and radians; configurations are (B, dof) in ``RobotInfo.joint_names`` order.
 
-IK is damped least squares (:class:`pytorch_kinematics.PseudoInverseIK`) batched over targets and
-restarts; restarts are drawn from a local ``numpy`` generator, so results depend on ``rng_seed`` only. All
-attempts run in one batch with fast options (:data:`SOLVER_OPTIONS`); the targets none of whose attempts is
-accepted are solved again from the same starts with pytorch-kinematics' more robust defaults
-(:data:`FALLBACK_OPTIONS`). The solver iterates in ``solver_dtype`` (float32 by default, ~10% cheaper per
-iteration); acceptance is always checked with FK in ``dtype`` (float64 by default).
+IK is damped least squares batched over targets and restarts: by default the Levenberg-Marquardt kernel of
+:mod:`jaxrecon.planning.ik_jax` (JAX), or :class:`pytorch_kinematics.PseudoInverseIK` (``solver="torch"``).
+Restarts are drawn from a local ``numpy`` generator, so results depend on ``rng_seed`` only. All attempts run
+in one batch; the targets none of whose attempts is accepted are solved again from the same starts (JAX: with
+twice the iterations; torch: with pytorch-kinematics' more robust defaults, :data:`FALLBACK_OPTIONS`, after the
+fast :data:`SOLVER_OPTIONS`). The torch solver iterates in ``solver_dtype`` (float32 by default, ~10% cheaper
+per iteration), the JAX one in float32; acceptance is always checked with FK in ``dtype`` (float64 by default).
+Side by side on one core each (warm trials of 5-1-1, 5-2-1, 5-3-1): IK 1.4 s a trial with JAX, 3.3-7.0 s with
+torch, for the same success.
 """
 
 from __future__ import annotations
@@ -63,6 +66,8 @@ FALLBACK_OPTIONS: dict | None = dict(
 )
 #: The solver's own convergence tolerances as a fraction of the acceptance tolerances.
 SOLVER_TOL_FRACTION = 0.1
+#: The IK solvers of :class:`RobotKinematics`.
+SOLVERS = ("jax", "torch")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,6 +133,9 @@ class RobotKinematics:
       num_threads: torch CPU threads during each call (torch's setting is process-wide: it is set on entry
         and restored on exit; None leaves it alone). One thread is fastest for these small batched kernels,
         and several threads slow down badly on a loaded machine.
+      solver: the IK iterations: "jax" (:class:`ik_jax.PoseIK`, Levenberg-Marquardt; its second pass doubles
+        the iterations) or "torch" (:class:`pytorch_kinematics.PseudoInverseIK` with :data:`SOLVER_OPTIONS`, then
+        :data:`FALLBACK_OPTIONS`). Either way a solution is accepted only by FK in ``dtype``.
 
     Raises:
       ValueError: the MJCF's joints or base pose disagree with ``robot``.
@@ -139,7 +147,11 @@ class RobotKinematics:
         dtype: torch.dtype = torch.float64,
         num_threads: int | None = 1,
         solver_dtype: torch.dtype = torch.float32,
+        solver: str = "jax",
     ):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
+        self.solver = solver
         self.robot = robot
         self.dtype = dtype
         self.solver_dtype = solver_dtype
@@ -169,6 +181,13 @@ class RobotKinematics:
         self.dof = len(names)
         self._revolute = np.array([j.joint_type == "revolute" for j in self.chain.get_joints()])
         self._limits = torch.tensor(np.stack([self.q_low, self.q_high], 1), dtype=solver_dtype)
+
+    @functools.cached_property
+    def _pose_ik(self):
+        from jaxrecon.planning.ik_jax import PoseIK  # ik_jax imports lines, which imports this module
+        from jaxrecon.planning.lines import read_chain
+
+        return PoseIK(read_chain(self.robot))
 
     @functools.cached_property
     def lines(self) -> LineTracker:
@@ -360,6 +379,10 @@ class RobotKinematics:
         """Solver outputs (N, M, dof) within the limits and their FK poses (N, M, 4, 4) for targets (N, 4, 4)
         from starts (N, M, dof), with the :class:`pytorch_kinematics.PseudoInverseIK` ``options``."""
         n, m = starts.shape[:2]
+        if self.solver == "jax":
+            iterations = iters if options is SOLVER_OPTIONS else 2 * iters
+            q = self._pose_ik.solve(T_world, starts, iterations, pos_tol, rot_tol)
+            return q, self.fk(q.reshape(-1, self.dof)).reshape(n, m, 4, 4)
         dt = self.solver_dtype
         with self._threads():
             solver = pk.PseudoInverseIK(
