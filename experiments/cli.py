@@ -86,6 +86,7 @@ def cmd_run(args) -> int:
             workers=args.workers,
             ray_address=args.ray,
             timeout_scale=args.timeout_scale,
+            pin=not args.no_pin,
         )
     except KeyboardInterrupt:
         print(f"jaxrecon: interrupted; finished trials are kept in {args.out} (rerun to resume)", file=sys.stderr)
@@ -151,6 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trials", type=int, default=1, help="trials per algorithm and instance (default 1)")
     run.add_argument("--seed", type=int, default=0, help="seed of trial 0; trial k has seed + k (default 0)")
     run.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    run.add_argument(
+        "--no-pin", action="store_true", help="do not give each local worker its own CPU (default: pinned, if enough)"
+    )
     run.add_argument("--ray", default=None, metavar="ADDRESS", help="run on the Ray cluster at ADDRESS instead")
     run.add_argument("--out", required=True, help="output folder (trials.jsonl, sweep.json, logs/)")
     run.add_argument("--timeout-scale", type=float, default=1.0, help="multiplies the paper's timeouts (default 1)")

@@ -219,14 +219,28 @@ def plan_trials(
 # ----------------------------------------------------------------------------- engines
 
 
-def run_local(specs: Sequence[TrialSpec], workers: int, on_record: Callable[[dict], None], **worker_kw) -> None:
+def worker_cpus(workers: int, pin: bool = True) -> list[frozenset | None]:
+    """The CPUs of each of ``workers`` local workers: with ``pin`` and more than one worker, one CPU of this
+    process's own each (``os.sched_getaffinity``), so that concurrent trials do not contend for the cores (each
+    runs as on a one-core machine) as long as there are enough; otherwise None each (all CPUs)."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not pin or workers < 2 or len(cpus) < workers:
+        return [None] * workers
+    return [frozenset({cpus[k]}) for k in range(workers)]
+
+
+def run_local(
+    specs: Sequence[TrialSpec], workers: int, on_record: Callable[[dict], None], pin: bool = True, **worker_kw
+) -> None:
     """Run ``specs`` on ``workers`` worker processes, calling ``on_record(record)`` as each trial ends (in this
-    process). A worker whose trial overruns is killed and replaced; the others go on."""
+    process). A worker whose trial overruns is killed and replaced; the others go on. ``pin``: each worker on
+    its own CPU (:func:`worker_cpus`)."""
     if workers < 1:
         raise RunError(f"--workers must be at least 1, got {workers}")
     pending = list(reversed(specs))
     context = multiprocessing.get_context("spawn")
-    pool = [TrialWorker(context, **worker_kw) for _ in range(min(workers, len(specs)))]
+    n = min(workers, len(specs))
+    pool = [TrialWorker(context, cpus=c, **worker_kw) for c in worker_cpus(n, pin)]
     try:
         for worker in pool:
             worker.submit(pending.pop())
@@ -366,8 +380,10 @@ def run_sweep(
     ray_address: str | None = None,
     timeout_scale: float = 1.0,
     progress_stream=None,
+    pin: bool = True,
 ) -> dict:
-    """Run (or resume) a sweep; return ``{"planned", "skipped", "ran", "succeeded", "trials_file"}``.
+    """Run (or resume) a sweep; return ``{"planned", "skipped", "ran", "succeeded", "trials_file"}``. ``pin``: local
+    workers each on their own CPU (:func:`worker_cpus`).
 
     Raises:
       RunError: bad input (named). TrialsFileError: a corrupt ``trials.jsonl`` in ``out``.
@@ -405,7 +421,7 @@ def run_sweep(
             if ray_address:
                 run_ray(todo, ray_address, on_record)
             else:
-                run_local(todo, workers, on_record)
+                run_local(todo, workers, on_record, pin=pin)
         finally:
             progress.close()
     return summary

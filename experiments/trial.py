@@ -296,9 +296,12 @@ def _watch_parent(parent_pid: int) -> None:
             os._exit(3)
 
 
-def _worker_main(conn, parent_pid: int) -> None:
+def _worker_main(conn, parent_pid: int, cpus: frozenset | None = None) -> None:
     """A worker's loop: receive a :class:`TrialSpec` (None: stop), send ``("started",)`` when its clock starts and
-    ``("done", record)`` at the end. The trial's stdout and stderr (C libraries included) go to its log file."""
+    ``("done", record)`` at the end. The trial's stdout and stderr (C libraries included) go to its log file.
+    ``cpus``: run on these CPUs only (set before JAX, XLA or torch size their thread pools)."""
+    if cpus:
+        os.sched_setaffinity(0, cpus)
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
     import sims.world  # noqa: F401  (warm the imports before the first trial)
 
@@ -336,9 +339,11 @@ class TrialWorker:
     Args:
       context: a multiprocessing context (default: "spawn").
       setup_timeout_s: seconds a worker may take to start and build the world before the trial's clock starts.
+      cpus: optional set of CPU indices the worker process runs on (``os.sched_setaffinity``); None: all.
     """
 
-    def __init__(self, context=None, setup_timeout_s: float = SETUP_TIMEOUT_S):
+    def __init__(self, context=None, setup_timeout_s: float = SETUP_TIMEOUT_S, cpus=None):
+        self._cpus = frozenset(int(c) for c in cpus) if cpus else None
         self._ctx = context or multiprocessing.get_context("spawn")
         self._setup_timeout_s = float(setup_timeout_s)
         self._process = None
@@ -353,7 +358,7 @@ class TrialWorker:
 
     def _spawn(self) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
-        self._process = self._ctx.Process(target=_worker_main, args=(child, os.getpid()), daemon=True)
+        self._process = self._ctx.Process(target=_worker_main, args=(child, os.getpid(), self._cpus), daemon=True)
         self._process.start()
         child.close()
         self._conn = parent

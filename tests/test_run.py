@@ -47,6 +47,12 @@ FAKES = textwrap.dedent(
         return _result(n=n_objects)
 
 
+    def cpus(env, *, seed, n_objects=None, deadline_s=None, log=None):
+        log("cpus " + ",".join(str(c) for c in sorted(os.sched_getaffinity(0))))
+        time.sleep(1.0)  # both workers busy at once
+        return _result()
+
+
     def sleepy(env, *, seed, n_objects=None, deadline_s=None, log=None):
         log("reconstruct(0): ok [0.10 s]")
         log("reconstruct(1): failed: something [0.10 s]")
@@ -273,3 +279,24 @@ def test_plan_seeds_timeouts_and_selection(paper):
     assert {s.timeout_s for s in specs if s.instance.name == "8-2-3"} == {200.0}
     with pytest.raises(RunError, match="7-7"):
         select_instances(paper.instances, "7-7")
+
+
+@pytest.mark.parametrize("pin", [True, False])
+def test_local_workers_each_get_their_own_cpu_unless_told_not_to(fakes, paper_path, tmp_path, pin):
+    from experiments.run import worker_cpus
+
+    mine = sorted(os.sched_getaffinity(0))
+    assert worker_cpus(1) == [None] and worker_cpus(len(mine) + 1) == [None] * (len(mine) + 1)
+    assert worker_cpus(2, pin=False) == [None, None]
+    args = ["run", "--algorithms", "fakealgo:cpus", "--instances", paper_path, "--select", "5-1-1,5-1-2"]
+    args += ["--workers", 2, "--out", tmp_path] + ([] if pin else ["--no-pin"])
+    result = jaxrecon(fakes, *args)
+    assert result.returncode == 0, result.stderr
+    seen = []
+    for name in ("5-1-1", "5-1-2"):
+        log = (tmp_path / "logs" / f"{name}__fakealgo_cpus__0.log").read_text()
+        seen.append(log.split("action: cpus ")[1].split()[0])
+    if pin and len(mine) >= 2:
+        assert sorted(seen) == sorted(f"{c}" for c in mine[:2])  # one CPU each, different
+    else:
+        assert seen == [",".join(map(str, mine))] * 2
