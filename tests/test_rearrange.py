@@ -91,7 +91,7 @@ def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_fro
             clearance_m=cfg.clearance_m,
         )
     )
-    kernels = np.asarray(placement.footprints(b.models, 0, np.asarray(cfg.yaws), masks=_cons(b)))
+    kernels = np.asarray(placement.footprints(b.models, 0, np.asarray(cfg.yaws), masks=volumes.plausible_volumes(b)))
     c = (kernels.shape[1] - 1) // 2
     X, Y = cmap.shape
 
@@ -303,7 +303,9 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
         bottom = float(slot_points(b, j, _cons(b)[j])[:, 2].min()) - ws.voxel_m / 2  # the held volume's bottom
         lane = np.asarray(placement.collision_map(cleared, j, wall, above_m=bottom + 0.08 - cfg.clearance_m, **kw))
         assert not lane[:3, 10:30].any() and cmap[:3].all()  # the wall's top layer (5-6 cm) is below the lane's
-        kernels = np.asarray(placement.footprints(b.models, j, np.asarray(cfg.yaws), masks=_cons(b)))
+        kernels = np.asarray(
+            placement.footprints(b.models, j, np.asarray(cfg.yaws), masks=volumes.plausible_volumes(b))
+        )
         c = (kernels.shape[1] - 1) // 2
         X, Y = cmap.shape
 
