@@ -182,8 +182,9 @@ def test_a_line_through_an_unreachable_target_fails_where_it_breaks(robot, kin, 
     # The first failed waypoint really breaks a rule (by float64 FK), so the line was cut where it breaks.
     broken = res.pos_err_m[0, k] > POS_TOL_M or res.rot_err_rad[0, k] > ROT_TOL_RAD or res.jump_rad[0, k] > MAX_JUMP
     assert broken
-    # The old per-waypoint IK, seeded by the last accepted configuration, does not continue the line there either.
-    old = kin.ik(res.targets[0, k][None], q_seed=res.q[0, k - 1], restarts=0)
+    # The old per-waypoint IK (pytorch-kinematics' solver, which cartesian lines used before this tracker), seeded by
+    # the last accepted configuration, does not continue the line there either.
+    old = RobotKinematics(robot, solver="torch").ik(res.targets[0, k][None], q_seed=res.q[0, k - 1], restarts=0)
     assert not (old.ok[0] and np.max(np.abs(old.q[0] - res.q[0, k - 1])) <= MAX_JUMP)
     # A batch: the unreachable line does not disturb the others, and padding does not change any line.
     both = tracker.track(np.concatenate([starts[:3], q0]), T0, np.stack([pose([-0.15, 0, 0.07])] * 3 + [far]), n)
