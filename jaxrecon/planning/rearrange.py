@@ -2,14 +2,15 @@
 the reconstructed ones to sampled placements; refuse when a blocker is not reconstructed.
 
 Per blocker (front-most first): the free placements come from one batched convolution of the blocker's
-conservative footprint at K yaws over a 2-D collision map of the floor (:mod:`jaxrecon.planning.placement`)
-that also blocks ``i``'s sweep volume, vision cone and conservative volume; a placement must be reachable by a
-straight push along +x from outside the shelf (every footprint along the way free too); when none is, the
-object may be carried in higher (``RearrangeConfig.carry_m``), over objects lower than its bottom there, and
-lowered straight down onto the placement, if it fits under the ceiling. Sampled placements are
-validated by IK with the grasp the pick will use (a continuous family through insertion, lowering and retreat)
-before anything moves; then the blocker is picked, carried and set down (:mod:`jaxrecon.planning.grasping`),
-every motion planned and checked with the held object's conservative volume. All loops are bounded.
+plausible footprint (``volumes.plausible_volumes``) at K yaws over a 2-D collision map of the floor
+(:mod:`jaxrecon.planning.placement`) that also blocks ``i``'s sweep volume, vision cone and conservative
+volume; a placement must be reachable by a straight push along +x from outside the shelf (every footprint along
+the way free too); when none is, the object may be carried in higher (``RearrangeConfig.carry_m``), over
+objects lower than its bottom there, and lowered straight down onto the placement, if it fits under the
+ceiling. Sampled placements are validated by IK with the grasp the pick will use (a continuous family through
+insertion, lowering and retreat) before anything moves; then the blocker is picked, carried and set down
+(:mod:`jaxrecon.planning.grasping`), every motion planned and checked with the held object's plausible volume.
+All loops are bounded.
 """
 
 from __future__ import annotations
