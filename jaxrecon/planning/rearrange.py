@@ -268,6 +268,15 @@ def reachable_placements(
     the way only what reaches above the carried object's bottom, less ``clearance_m``, blocks it (the same map
     over those layers only); the placement's own cells stay free floor to top. None: at the rest's height, every
     layer blocks (the object is carried at its lift, a hair above the rest)."""
+    return first_reachable(belief, slot, avoid, cfg, floor_band_m, [carry_m])[0]
+
+
+def first_reachable(
+    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float, carries
+) -> tuple[np.ndarray, float | None]:
+    """(free (K, X, Y), its carry): :func:`reachable_placements` at each of ``carries`` (None or metres) in
+    order, the first with a reachable placement (else all False and None). The full map, the kernels and the
+    free placements are computed once; only the push's lane changes with the carry."""
     ws = belief.config.workspace
     belief = dataclasses.replace(
         belief, net_occluded=volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)
@@ -282,20 +291,29 @@ def reachable_placements(
         )  # fmt: skip
 
     cmap = cmap_above(0.0)
-    lane = cmap
-    if carry_m is not None:
-        bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
-        lane = cmap_above(max(0.0, bottom_m + carry_m - cfg.clearance_m - ws.origin_m[2]))
     kernels = placement.footprints(
         belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief)
     )
     c = (kernels.shape[1] - 1) // 2
     on_floor = np.asarray(placement.free_placements(cmap, kernels))
-    # 2c + 1 free rows in front of the opening; the push starts at ext row c, the first whose kernel lies wholly
-    # in ext (free_placements counts cells beyond the map as blocked); map row 0 is ext row 2c + 1.
-    ext = np.vstack([np.zeros((2 * c + 1, lane.shape[1]), bool), lane])
-    swept = np.logical_and.accumulate(np.asarray(placement.free_placements(ext, kernels))[:, c:], axis=1)
-    return on_floor & swept[:, c + 1 :]
+    bottom_m = None
+    free, carry = np.zeros_like(on_floor), None
+    for carry in carries:
+        if not on_floor.any():  # no free placement at all: no carry helps
+            break
+        lane = cmap
+        if carry is not None:
+            if bottom_m is None:
+                bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
+            lane = cmap_above(max(0.0, bottom_m + carry - cfg.clearance_m - ws.origin_m[2]))
+        # 2c + 1 free rows in front of the opening; the push starts at ext row c, the first whose kernel lies
+        # wholly in ext (free_placements counts cells beyond the map as blocked); map row 0 is ext row 2c + 1.
+        ext = np.vstack([np.zeros((2 * c + 1, lane.shape[1]), bool), lane])
+        swept = np.logical_and.accumulate(np.asarray(placement.free_placements(ext, kernels))[:, c:], axis=1)
+        free = on_floor & swept[:, c + 1 :]
+        if free.any():
+            return free, carry
+    return free, None
 
 
 def carry_heights(belief: Belief, slot: int, cfg: RearrangeConfig) -> list[float]:
@@ -315,14 +333,8 @@ def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig
     T_grid = np.asarray(b.models.T_world_grid[j], np.float64)
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid  # the grasp pick() will make
     with ctx.timed("pose_generation"):
-        free = reachable_placements(b, j, avoid, cfg, ctx.floor_band_m)
-        carry = None
-        heights = carry_heights(b, j, cfg) if not free.any() else []
-        for h in heights:  # nothing reachable at the lift: carried higher, over lower objects
-            free = reachable_placements(b, j, avoid, cfg, ctx.floor_band_m, carry_m=h)
-            if free.any():
-                carry = h
-                break
+        heights = carry_heights(b, j, cfg)  # tried in order when nothing is reachable at the lift
+        free, carry = first_reachable(b, j, avoid, cfg, ctx.floor_band_m, [None, *heights])
         drawn = placement.sample_placements(
             jnp.asarray(free), cfg.samples, ctx.split_key(), np.asarray(cfg.yaws), b.config.workspace
         )
