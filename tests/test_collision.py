@@ -96,6 +96,47 @@ def test_distance_field_matches_brute_force():
     np.testing.assert_allclose(np.asarray(distance.lower_bound(field, centres.astype(np.float32))), 0, atol=1e-6)
 
 
+def test_field_cache_returns_the_field_of_an_equal_mask_and_only_that():
+    rng = np.random.default_rng(3)
+    grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (9, 11, 7))
+    mask = rng.random(grid.shape) < 0.05
+    cache = distance.FieldCache(size=2)
+    f = cache.build(mask, grid, 3, 0.1)
+    np.testing.assert_array_equal(np.asarray(f.dist_m), np.asarray(distance.build(mask, grid, 3, 0.1).dist_m))
+    assert cache.build(mask.copy(), grid, 3, 0.1) is f and (cache.hits, cache.misses) == (1, 1)
+    other = mask.copy()
+    other[4, 5, 3] = ~other[4, 5, 3]  # one voxel differs
+    g = cache.build(other, grid, 3, 0.1)
+    assert g is not f
+    np.testing.assert_array_equal(np.asarray(g.dist_m), np.asarray(distance.build(other, grid, 3, 0.1).dist_m))
+    assert cache.build(mask, grid, 2, 0.1) is not f and cache.build(mask, grid, 3, 0.05) is not f  # pad, cap
+    assert len(cache) == 2 and cache.build(mask, grid, 3, 0.1) is not f  # f was evicted (least recent first)
+    assert cache.derived(g, "n", lambda x: 7) == 7 and cache.derived(g, "n", lambda x: 8) == 8  # g evicted too
+    h = cache.build(mask, grid, 3, 0.1)
+    assert cache.derived(h, "n", lambda x: 7) == 7 and cache.derived(h, "n", lambda x: 8) == 7  # kept with h
+    none = distance.FieldCache(size=0)
+    assert none.build(mask, grid, 3, 0.1) is not none.build(mask, grid, 3, 0.1) and len(none) == 0
+    with pytest.raises(ValueError, match="size"):
+        distance.FieldCache(size=-1)
+
+
+def test_cached_fields_give_the_same_checks_as_fresh_ones(boxes):
+    world = boxes
+    belief = first_belief(world)
+    cached = BeliefCollisionChecker(world.robot, world.shelf)
+    fresh = BeliefCollisionChecker(world.robot, world.shelf, field_cache=0)
+    rng = np.random.default_rng(5)
+    lo, hi = np.asarray(world.robot.q_low), np.asarray(world.robot.q_high)
+    qs = np.vstack([world.q, rng.uniform(lo, hi, (200, len(lo)))])
+    for kw in ({}, {"ignore_slot": 0}, {}, {"ignore_slot": 0}):  # the last two: every field from the cache
+        a, b = cached.update(belief, **kw).check(qs), fresh.update(belief, **kw).check(qs)
+        for part in ("free", "shelf_or_self", "belief", "held"):
+            np.testing.assert_array_equal(getattr(a, part), getattr(b, part), err_msg=f"{kw} {part}")
+        assert [cached.is_free_fast(q) for q in qs[:40]] == [fresh.is_free_fast(q) for q in qs[:40]]
+    assert cached.fields.hits >= 3 and fresh.fields.hits == 0
+    assert not a.free.all() and a.free.any()  # the configurations test both outcomes
+
+
 def test_home_free_shelf_and_object_hits_and_the_suction_exemption(boxes):
     world = boxes
     belief = first_belief(world)

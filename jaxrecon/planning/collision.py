@@ -177,6 +177,8 @@ class BeliefCollisionChecker:
       compiler_options: XLA options of the check kernels (None: XLA's defaults).
       floor_band_m: ASSUMPTION of :func:`volumes.floor_cleared` (0: none): never-observed-free voxels of the
         floor band under space seen free are not obstacles.
+      field_cache: how many obstacle fields :meth:`update` keeps, found again by their masks' content
+        (:class:`distance.FieldCache`; 0: every update builds its fields afresh).
     """
 
     def __init__(
@@ -188,6 +190,7 @@ class BeliefCollisionChecker:
         touch_m: float = 0.02,
         compiler_options: dict | None = COMPILER_OPTIONS,
         floor_band_m: float = 0.0,
+        field_cache: int = 8,
     ):
         if not floor_band_m >= 0:
             raise ValueError(f"floor_band_m: must be >= 0, got {floor_band_m}")
@@ -271,6 +274,7 @@ class BeliefCollisionChecker:
         self._seg_tcp = (ends - t) @ R
         self._full = self._zone_field = None
         self._np_fields_cache = None
+        self.fields = distance.FieldCache(field_cache)
         self._belief_kernel, self._held_kernel = _kernels(compiler_options)
         self._held = None
         self._fast = None  # the numpy fast path (built on first use after each update)
@@ -330,7 +334,7 @@ class BeliefCollisionChecker:
         cap = self._max_clear + 2 * math.sqrt(3) * ws.voxel_m
         target = cons_ws[int(ignore_slot)] if ignore_slot is not None else np.zeros_like(net)
         self._full_mask = net | others | target
-        self._full = distance.build(self._full_mask, ws, pad, cap)
+        self._full = self.fields.build(self._full_mask, ws, pad, cap)
         self._held_field = None
         ignore = sorted({int(k) for k in held_ignore_boxes})
         if ignore and held_slot is None:
@@ -358,14 +362,14 @@ class BeliefCollisionChecker:
             held_clear = 0.5 * math.sqrt(3) * belief.models.grid.voxel_m + self.margin_m
             self._held_cap_m = collision_np.held_field_cap_m(held_clear, fine.voxel_m)
             held_pad = math.ceil(self._held_cap_m / fine.voxel_m) + 1
-            self._held_field = distance.build(up, fine, held_pad, self._held_cap_m)
+            self._held_field = self.fields.build(up, fine, held_pad, self._held_cap_m)
         self._cap_m = cap
         self._zone_field, self._zone_mask = self._full, self._full_mask
         if ignore_slot is not None:
-            near = np.asarray(distance.build(own_ws[int(ignore_slot)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
+            near = np.asarray(self.fields.build(own_ws[int(ignore_slot)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
             near = near <= self.touch_m
             self._zone_mask = (net & ~near) | others
-            self._zone_field = distance.build(self._zone_mask, ws, pad, cap)
+            self._zone_field = self.fields.build(self._zone_mask, ws, pad, cap)
         self._exact = (
             collision_np.ExactCubes(self._full_mask, ws.origin_m, ws.voxel_m),
             collision_np.ExactCubes(self._zone_mask, ws.origin_m, ws.voxel_m),
@@ -502,10 +506,14 @@ class BeliefCollisionChecker:
     def _np_fields(self) -> tuple[collision_np.NpField, collision_np.NpField]:
         """The two robot fields in float64 numpy (built once per update)."""
         if self._np_fields_cache is None:
-            full = collision_np.NpField.of(self._full)
-            zone = full if self._zone_field is self._full else collision_np.NpField.of(self._zone_field)
+            full = self._np_field(self._full)
+            zone = full if self._zone_field is self._full else self._np_field(self._zone_field)
             self._np_fields_cache = (full, zone)
         return self._np_fields_cache
+
+    def _np_field(self, field: distance.DistanceField) -> collision_np.NpField:
+        """``field`` in float64 numpy, kept with it in the field cache."""
+        return self.fields.derived(field, "numpy", collision_np.NpField.of)
 
     def is_free(self, q) -> bool:
         """Whether one (dof,) configuration is free."""
@@ -554,7 +562,7 @@ class BeliefCollisionChecker:
         held = None
         if self._held is not None:
             pts, _, clear, _ = self._held
-            held_field = collision_np.NpField.of(self._held_field)
+            held_field = self._np_field(self._held_field)
             held = collision_np.HeldObject(
                 pts,
                 clear,
