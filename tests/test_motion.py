@@ -228,5 +228,35 @@ def test_straight_line_is_taken_only_when_every_waypoint_is_free(scene):
         r = planner.plan(q_home, q_pre, seed=0)
         assert r.ok and r.attempts == 0 and r.timings_s["plan"] == 0.0
         np.testing.assert_array_equal(r.path, planner.densify(np.vstack([q_home, q_pre])))
-    rrt = MotionPlanner(world.robot, checker, kin, try_straight=False).plan(q_home, q_pre, seed=0)
-    assert rrt.ok and rrt.attempts >= 1 and rrt.timings_s["straight"] == 0.0
+    rrt = MotionPlanner(world.robot, checker, kin, try_straight=False, via_tries=0).plan(q_home, q_pre, seed=0)
+    assert rrt.ok and rrt.attempts >= 1 and rrt.timings_s["straight"] == 0.0 and rrt.timings_s["via"] == 0.0
+
+
+def test_a_via_path_is_two_lines_every_waypoint_free(scene):
+    """Among random free pairs whose straight line is blocked, :meth:`MotionPlanner.via` returns None or the
+    densified polyline start -> via -> goal, each waypoint free by the batched check (the oracle), and the same
+    path for the same seed; plan() takes it (no RRTConnect) where it exists."""
+    world, _, checker, kin, planner, _, _, _ = scene
+    rng = np.random.default_rng(1)
+    lo, hi = world.robot.q_low, world.robot.q_high
+    free_qs = [q for q in rng.uniform(lo, hi, size=(600, 7)) if checker.is_free(q)]
+    pairs = [(a, b) for a, b in zip(free_qs[::2], free_qs[1::2]) if planner.straight(a, b) is None][:8]
+    assert len(pairs) >= 4
+    found = 0
+    for k, (a, b) in enumerate(pairs):
+        path = planner.via(a, b, seed=k)
+        if path is None:
+            continue
+        found += 1
+        assert checker.check(path).free.all()
+        assert_dense(kin, path)
+        # One corner: the path is densify([a, via, b]) for one of its own waypoints.
+        corners = [q for q in path[1:-1] if np.array_equal(planner.densify(np.vstack([a, q, b])), path)]
+        assert len(corners) == 1
+        np.testing.assert_array_equal(planner.via(a, b, seed=k), path)  # reproducible
+        r = planner.plan(a, b, seed=k)
+        assert r.ok and r.attempts == 0 and r.timings_s["via"] > 0 and r.timings_s["plan"] == 0.0
+        assert checker.check(r.path).free.all()
+    assert found >= 2  # vias exist for most blocked pairs
+    with pytest.raises(ValueError, match="via_tries"):
+        MotionPlanner(world.robot, checker, kin, via_tries=-1)

@@ -160,7 +160,7 @@ def _goal_at(ctx: Planner, j: int, xy_yaw, cfg: RearrangeConfig) -> PlaceGoal | 
     face = grasp_point(b, j)
     if face is None:
         return None
-    T_grid = np.asarray(b.models.T_world_grid[j], np.float64)
+    T_grid = np.asarray(b.models.T_world_grid, np.float64)[j]
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid
     goal = place_poses(b, j, placement.placed_pose(T_grid, xy_yaw), T_tcp_grid, cfg)
     q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
@@ -326,7 +326,7 @@ def move_choices(
         for j in sorted({c[0] for c in choices}):
             idx = [k for k, c in enumerate(choices) if c[0] == j]
             others = np.concatenate([pts[s] for s in active if s != j] or [np.zeros((0, 3))])
-            T = np.asarray(b.models.T_world_grid[j], np.float64)
+            T = np.asarray(b.models.T_world_grid, np.float64)[j]
             new = [slot_points(b, j, vols[j], placement.placed_pose(T, choices[k][1])) for k in idx]
             gains[idx] = revealed_counts(target, others, pts[j], new, ctx.env.camera) * ws.voxel_volume_m3
     return choices, gains

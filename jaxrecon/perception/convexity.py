@@ -52,7 +52,7 @@ def top_lower_bound_m(models: ObjectModels, slot: int, trunc_m: float, free_late
     camera z, at most 1.74 times that along a ray of a 90 degree field of view, behind a surface point of the
     object seen at its pixel, and within ``free_lateral_m`` of that pixel's line of sight)."""
     g = models.grid
-    T = np.asarray(models.T_world_grid[slot], np.float64)
+    T = np.asarray(models.T_world_grid, np.float64)[slot]
     opt = np.asarray((models.weight[slot] > 0) & (models.tsdf[slot] <= 0))
     top_voxel = T[2, 3] + g.origin_m[2] + (np.flatnonzero(opt.any(axis=(0, 1))).max() + 0.5) * g.voxel_m
     return max(observed.seen_top_world(models, slot) - SEEN_TOP_TOL_M, top_voxel - 2 * trunc_m - free_lateral_m)
@@ -157,7 +157,7 @@ def excluded_columns(
     g = models.grid
     X, Y = g.shape[0], g.shape[1]
     none = np.zeros((X, Y), bool)
-    T = np.asarray(models.T_world_grid[slot], np.float64)
+    T = np.asarray(models.T_world_grid, np.float64)[slot]
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-6):
         return none
     hull = convex_hull_2d(observed.points_world(models, slot))
@@ -209,7 +209,7 @@ def excluded_columns(
     radius = np.concatenate([radius, np.full(pad, np.inf)])  # an infinite disk lies in no hull
     apex = corners[np.concatenate([flat, np.repeat(flat[:1], _bucket(len(flat)) - len(flat))])]
     normals, offsets, vertices = hull_constraints(hull, observed.N_DIRECTIONS)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731 (numpy into the jitted kernel: no eager conversion)
     got = np.asarray(disk_in_apex_hull(f32(normals), f32(offsets), f32(vertices), f32(apex), f32(centres), f32(radius)))
     inside = np.zeros(((X + 1) * (Y + 1), m), bool)
     inside[flat] = got[: len(flat)]
@@ -238,8 +238,8 @@ def own_free_xy(
     (:func:`top_lower_bound_m`), so the bottom is at most that high; free centres at least ``free_lateral_m`` above
     it and below ``z_max`` count. Frame-free: it holds while the object is carried."""
     g = models.grid
-    T = np.asarray(models.T_world_grid[slot], np.float64)
-    weight, tsdf = np.asarray(models.weight[slot]), np.asarray(models.tsdf[slot])
+    T = np.asarray(models.T_world_grid, np.float64)[slot]
+    weight, tsdf = np.asarray(models.weight)[slot], np.asarray(models.tsdf)[slot]
     opt = (weight > 0) & (tsdf <= 0)
     z = T[2, 3] + g.origin_m[2] + (np.arange(g.shape[2]) + 0.5) * g.voxel_m  # upright: world z of each layer
     layers = np.flatnonzero(opt.any(axis=(0, 1)))

@@ -115,8 +115,8 @@ def fuse_top(top_z, T_world_grid, label, camera: Camera, depth_m, seg) -> jax.Ar
 
 def seen_top_world(models, slot: int) -> float:
     """World z of ``slot``'s highest seen surface point (metres; -inf if none), for an upright grid."""
-    T = np.asarray(models.T_world_grid[slot], np.float64)
-    return float(T[2, 3] + np.asarray(models.seen_top_z[slot], np.float64))
+    T = np.asarray(models.T_world_grid, np.float64)[slot]
+    return float(T[2, 3] + np.asarray(models.seen_top_z, np.float64)[slot])
 
 
 def shift(xy, h, offset_xy) -> tuple[jax.Array, jax.Array]:
@@ -129,11 +129,11 @@ def shift(xy, h, offset_xy) -> tuple[jax.Array, jax.Array]:
 
 def points(models, slot: int) -> np.ndarray:
     """(M, 2) float64 grid-frame xy of ``slot``'s kept points (M <= K; none if nothing was seen)."""
-    h = np.asarray(models.footprint_h[slot])
-    return np.asarray(models.footprint_xy[slot], np.float64)[np.isfinite(h)]
+    h = np.asarray(models.footprint_h)[slot]
+    return np.asarray(models.footprint_xy, np.float64)[slot][np.isfinite(h)]
 
 
 def points_world(models, slot: int) -> np.ndarray:
     """(M, 2) world xy of ``slot``'s kept points, for an upright grid (its z axis along world z)."""
-    T = np.asarray(models.T_world_grid[slot], np.float64)
+    T = np.asarray(models.T_world_grid, np.float64)[slot]
     return points(models, slot) @ T[:2, :2].T + T[:2, 3]

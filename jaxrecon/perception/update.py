@@ -269,4 +269,4 @@ def grasp_offset(belief: Belief, slot: int, T_world_tcp) -> np.ndarray:
     T_tcp = np.asarray(T_world_tcp, dtype=np.float64)
     if T_tcp.shape != (4, 4):
         raise ShapeError(f"T_world_tcp: expected shape (4, 4), got {T_tcp.shape}")
-    return np.linalg.inv(T_tcp) @ np.asarray(belief.models.T_world_grid[slot], dtype=np.float64)
+    return np.linalg.inv(T_tcp) @ np.asarray(belief.models.T_world_grid, dtype=np.float64)[slot]

@@ -215,13 +215,16 @@ def floor_cleared(net_occluded, min_height_m: float, voxel_m: float):
       net_occluded: (X, Y, Z) bool workspace mask, never observed free; z index 0 on the floor.
       min_height_m: height of the band, metres (whole voxels, rounded down).
       voxel_m: the workspace voxel edge, metres.
+
+    Returns a jax array for a traced ``net_occluded``, else a numpy array (eager jax ops cost more than the work).
     """
-    net = jnp.asarray(net_occluded)
+    xp = jnp if isinstance(net_occluded, jax.core.Tracer) else np
+    net = xp.asarray(net_occluded)
     k = int(math.floor(min_height_m / voxel_m + 1e-9))
     if k <= 0 or k >= net.shape[2]:
         return net
     seen_above = ~net[:, :, k]
-    band = jnp.arange(net.shape[2]) < k
+    band = xp.arange(net.shape[2]) < k
     return net & ~(band[None, None, :] & seen_above[:, :, None])
 
 
@@ -295,7 +298,7 @@ def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
     """(Y, Z) int grid x index of each row's observed front (X: none), or None when the slot's grid is not
     axis-aligned with the world: the first voxel of surface evidence (:func:`surface_evidence`, rows grown by
     one in y and z). Behind its low face, a point of the row that is object has object all the way to it."""
-    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
         return None
     return _front_index(np.asarray(surface_evidence(belief.models))[slot], slack=0)
@@ -385,7 +388,7 @@ def cover_slots(belief: Belief, masks, exact: bool = True) -> np.ndarray:
     used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))
     if len(used):
         m = belief.models
-        sub = dataclasses.replace(m, T_world_grid=m.T_world_grid[used])
+        sub = dataclasses.replace(m, T_world_grid=np.asarray(m.T_world_grid)[used])  # numpy: no eager gather
         out[used] = np.asarray(in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True, exact=exact))
     return out
 
@@ -472,13 +475,13 @@ def _minus_observed_others(belief: Belief, cons: np.ndarray, slot: int, claimed:
     ids = np.argwhere(cons[slot])
     if len(ids) == 0:
         return
-    T = np.asarray(m.T_world_grid[slot], np.float64)
+    T = np.asarray(m.T_world_grid, np.float64)[slot]
     pts = (np.asarray(g.origin_m) + (ids + 0.5) * g.voxel_m) @ T[:3, :3].T + T[:3, 3]
     opt = _claimed(m) if claimed is None else claimed
     for k in np.flatnonzero(np.asarray(m.label) >= 0):
         if k == slot or not opt[k].any():
             continue
-        Tk = np.asarray(m.T_world_grid[k], np.float64)
+        Tk = np.asarray(m.T_world_grid, np.float64)[k]
         idx = np.floor(((pts - Tk[:3, 3]) @ Tk[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
         inside = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
         hit = np.zeros(len(pts), bool)

@@ -1,4 +1,5 @@
-"""Joint-space motion planning (OMPL RRTConnect) and straight tcp lines, both densely re-checked.
+"""Joint-space motion planning (a straight line, one via point, else OMPL RRTConnect) and straight tcp lines,
+all densely re-checked.
 
 Every path this module returns is *dense*: consecutive waypoints differ by at most ``max_joint_step_rad``
 (default just under 1 degree) per joint and their tcps (by forward kinematics, world frame) by at most
@@ -34,6 +35,10 @@ MAX_JOINT_STEP_RAD = math.radians(1.0) * 0.98
 MAX_TCP_STEP_M = 0.01 * 0.98
 #: Waypoints of a straight joint line probed by the fast checker (coarse to fine) before its batched check.
 STRAIGHT_PROBES = 16
+#: Random via points :meth:`MotionPlanner.via` tries (each two straight lines) before RRTConnect.
+VIA_TRIES = 24
+#: The via points' spread about the start-goal midpoint, radians per joint: from the first to the last try.
+VIA_SIGMA_RAD = (0.3, 1.0)
 #: Margin of :meth:`MotionPlanner.densify`'s tcp bound for the difference of two FK implementations, metres.
 FK_HAIR_M = 1e-6
 
@@ -46,8 +51,9 @@ class MotionResult:
       path: (T, 7) dense joint path in radians, first row the start, or None on failure.
       status: "ok", "start_invalid", "goal_invalid", "no_path", "recheck_failed" or (cartesian) "ik_failed".
       reason: a human-readable explanation ("" when ok).
-      timings_s: wall seconds by phase: "plan", "simplify", "recheck" (cartesian: "ik", "recheck"), "total".
-      attempts: planner attempts used (seeds tried).
+      timings_s: wall seconds by phase: "straight", "via", "plan", "simplify", "recheck" (cartesian: "ik",
+        "recheck"), "total".
+      attempts: RRTConnect attempts used (seeds tried; 0 for a straight line or a via point).
     """
 
     path: np.ndarray | None
@@ -86,6 +92,8 @@ class MotionPlanner:
       try_straight: first try the straight joint-space line from start to goal (densified and checked like any
         path; up to ``STRAIGHT_PROBES`` of its waypoints by the fast checker first, so that a blocked line costs
         little) and return it when free; RRTConnect only when it is not.
+      via_tries: then up to this many random via points (:meth:`via`, two straight lines each, probed and
+        checked the same way) before RRTConnect (0: none).
     """
 
     def __init__(
@@ -100,6 +108,7 @@ class MotionPlanner:
         max_joint_step_rad: float = MAX_JOINT_STEP_RAD,
         max_tcp_step_m: float = MAX_TCP_STEP_M,
         try_straight: bool = True,
+        via_tries: int = VIA_TRIES,
     ):
         self.robot, self.checker, self.kin = robot, checker, kinematics
         self.max_attempts, self.resolution, self.simplify_steps = int(max_attempts), float(resolution), simplify_steps
@@ -107,6 +116,9 @@ class MotionPlanner:
         self.q_low, self.q_high = np.asarray(robot.q_low, np.float64), np.asarray(robot.q_high, np.float64)
         self.dof = robot.dof
         self.try_straight = bool(try_straight)
+        if via_tries < 0:
+            raise ValueError(f"via_tries: expected a count >= 0, got {via_tries}")
+        self.via_tries = int(via_tries)
 
     # ------------------------------------------------------------------ helpers
 
@@ -173,13 +185,39 @@ class MotionPlanner:
         free (:meth:`recheck`), else None. Up to ``STRAIGHT_PROBES`` waypoints spread along the line are tried
         with the fast checker first (never free where the batched check collides), so a blocked line is
         usually rejected after a few of them."""
-        dq = q_goal - q_start
-        n = max(1, math.ceil(float(np.max(np.abs(dq))) / self.max_joint_step_rad))
-        for k in _coarse_to_fine(n + 1, STRAIGHT_PROBES):  # points of the line, as densify would space them
-            if not self.checker.is_free_fast(q_start + dq * (k / n)):
-                return None
+        if not self._probe(q_start, q_goal):
+            return None
         dense = self.densify(np.vstack([q_start, q_goal]))
         return dense if np.asarray(self.checker.check(dense).free).all() else None
+
+    def _probe(self, q_a: np.ndarray, q_b: np.ndarray) -> bool:
+        """Whether up to ``STRAIGHT_PROBES`` points of the line ``q_a``-``q_b`` (spaced as :meth:`densify` would
+        space them, coarse to fine) are free by the fast checker (which never calls free what ``check`` does not)."""
+        dq = q_b - q_a
+        n = max(1, math.ceil(float(np.max(np.abs(dq))) / self.max_joint_step_rad))
+        return all(self.checker.is_free_fast(q_a + dq * (k / n)) for k in _coarse_to_fine(n + 1, STRAIGHT_PROBES))
+
+    def via(self, q_start: np.ndarray, q_goal: np.ndarray, seed: int, deadline: float | None = None):
+        """A dense path ``q_start`` -> via -> ``q_goal`` (two straight joint lines, (7,) each, radians), every
+        waypoint free (one batched check), or None. Up to ``via_tries`` vias are drawn about the midpoint
+        (normal, spread growing from ``VIA_SIGMA_RAD[0]`` to ``[1]`` per joint, clipped to the joint limits; from
+        ``seed``, so reproducible), until ``deadline`` (``time.perf_counter()``). Each is probed like
+        :meth:`straight` (the via itself, then both lines), so a blocked one costs a few fast checks."""
+        rng = np.random.default_rng(seed)
+        mid = 0.5 * (q_start + q_goal)
+        for t in range(self.via_tries):
+            if deadline is not None and time.perf_counter() >= deadline:
+                return None
+            sigma = VIA_SIGMA_RAD[0] + (VIA_SIGMA_RAD[1] - VIA_SIGMA_RAD[0]) * t / max(1, self.via_tries - 1)
+            q_via = np.clip(mid + rng.normal(0.0, sigma, self.dof), self.q_low, self.q_high)
+            if not self.checker.is_free_fast(q_via):
+                continue
+            if not (self._probe(q_start, q_via) and self._probe(q_via, q_goal)):
+                continue
+            dense = self.densify(np.vstack([q_start, q_via, q_goal]))
+            if np.asarray(self.checker.check(dense).free).all():
+                return dense
+        return None
 
     def _setup(self, seed: int, resolution: float) -> og.SimpleSetup:
         ou.RNG.setSeed(int(seed) % (2**31 - 2) + 1)  # before any OMPL object that samples
@@ -207,6 +245,7 @@ class MotionPlanner:
         """A dense, re-checked free joint path from ``q_start`` to ``q_goal`` (each (7,), radians).
 
         The straight joint line when it is free (``try_straight``; ``attempts`` 0, ``timings_s["straight"]``),
+        else a free path through one random via point (:meth:`via`; ``attempts`` 0, ``timings_s["via"]``),
         else RRTConnect (planning time bounded by what is left of ``time_limit_s``), deterministic
         simplification, :meth:`densify` and a batched check; on a re-check collision, retry with the
         next seed and half the resolution, up to ``max_attempts``. The same seed gives the same path
@@ -214,7 +253,7 @@ class MotionPlanner:
         """
         t0 = time.perf_counter()
         qs, qg = self._q(q_start, "q_start"), self._q(q_goal, "q_goal")
-        timings = {"straight": 0.0, "plan": 0.0, "simplify": 0.0, "recheck": 0.0}
+        timings = {"straight": 0.0, "via": 0.0, "plan": 0.0, "simplify": 0.0, "recheck": 0.0}
 
         def done(path, status, reason="", attempts=0) -> MotionResult:
             timings["total"] = time.perf_counter() - t0
@@ -231,6 +270,12 @@ class MotionPlanner:
             timings["straight"] = time.perf_counter() - t
             if line is not None:
                 return done(line, "ok", "", 0)
+        if self.via_tries and time.perf_counter() < deadline:
+            t = time.perf_counter()
+            path = self.via(qs, qg, seed * 7919 + 104729, deadline)
+            timings["via"] = time.perf_counter() - t
+            if path is not None:
+                return done(path, "ok", "", 0)
         reason = "no attempt within the time limit"
         status = "no_path"
         attempt = 0

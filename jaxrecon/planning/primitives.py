@@ -217,7 +217,8 @@ class Planner:
 
 def slot_points(belief: Belief, slot: int, mask: np.ndarray, T_world_grid=None) -> np.ndarray:
     """(N, 3) world centres of a slot's marked grid voxels (at ``T_world_grid``, default its belief pose)."""
-    T = np.asarray(belief.models.T_world_grid[slot] if T_world_grid is None else T_world_grid, np.float64)
+    T = np.asarray(belief.models.T_world_grid, np.float64)[slot] if T_world_grid is None else T_world_grid
+    T = np.asarray(T, np.float64)
     return belief.models.grid.centres_np()[np.asarray(mask)] @ T[:3, :3].T + T[:3, 3]
 
 
@@ -251,7 +252,7 @@ def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
     v = belief.models.grid.voxel_m
     front = p[:, 0].min()
     face = p[p[:, 0] < front + 1.5 * v]
-    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     seen = footprint.points_world(belief.models, slot)
     if len(seen) >= 3 and np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):
         return np.array([seen[:, 0].min() - FOOTPRINT_FACE_MARGIN_M, face[:, 1].mean(), face[:, 2].mean()])
@@ -357,7 +358,7 @@ def _extraction_hits_rows(belief: Belief, slot: int, lift_m: float, vols, net, f
     m, ws = belief.models, belief.config.workspace
     g = m.grid
     v, h = g.voxel_m, g.voxel_m / 2
-    T = np.asarray(m.T_world_grid[slot], np.float64)
+    T = np.asarray(m.T_world_grid, np.float64)[slot]
     o = np.asarray(g.origin_m) + T[:3, 3]  # the grid's low corner in the world
     ids = np.argwhere(vols[slot])
     x_k = o[0] + (ids[:, 0] + 0.5) * v
@@ -420,7 +421,7 @@ def _meets(belief: Belief, slot: int, mask: np.ndarray, corners: np.ndarray) -> 
     """Whether any cube, given by its 8 corners (M, 8, 3) world metres, has a corner in a ``mask`` voxel of
     ``slot``'s grid (cubes outside the grid's bounds are skipped first)."""
     g = belief.models.grid
-    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     lo = np.asarray(g.origin_m)
     hi = lo + np.asarray(g.shape) * g.voxel_m
     local_c = (corners.mean(axis=1) - T[:3, 3]) @ T[:3, :3]
@@ -433,7 +434,7 @@ def _meets(belief: Belief, slot: int, mask: np.ndarray, corners: np.ndarray) -> 
 def _grid_lookup(belief: Belief, slot: int, mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(N,) bool: the ``slot`` grid voxel holding each world point (N, 3) is marked in ``mask`` (outside: False)."""
     g = belief.models.grid
-    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     local = (pts - T[:3, 3]) @ T[:3, :3]
     idx = np.floor((local - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
     inside = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
@@ -483,7 +484,7 @@ def mark_outside_empty(
     if bool(belief.moved[slot]):
         return belief
     m, ws = belief.models, belief.config.workspace
-    T = np.asarray(m.T_world_grid[slot], np.float64)
+    T = np.asarray(m.T_world_grid, np.float64)[slot]
     c = m.grid.centres_np() @ T[:3, :3].T + T[:3, 3]
     lo = np.asarray(ws.origin_m) - 0.5 * m.grid.voxel_m
     hi = np.asarray(ws.high_m) + 0.5 * m.grid.voxel_m
@@ -503,9 +504,9 @@ def unseen_surface_count(belief: Belief, slot: int) -> int:
     voxels enclosed by observed surface are the solid's inside, which no view can observe (the TSDF is
     truncated at one voxel behind the surface); they stay in the conservative volume."""
     cons = np.asarray(volumes.conservative_in_shelf(belief))[slot]
-    weight = np.asarray(belief.models.weight[slot])
+    weight = np.asarray(belief.models.weight)[slot]
     unseen = cons & (weight == 0)
-    empty = np.pad((weight > 0) & (np.asarray(belief.models.tsdf[slot]) > 0), 1, constant_values=True)
+    empty = np.pad((weight > 0) & (np.asarray(belief.models.tsdf)[slot] > 0), 1, constant_values=True)
     n = unseen.shape
     touches = np.zeros(n, bool)
     for axis in range(3):

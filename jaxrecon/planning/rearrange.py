@@ -279,7 +279,7 @@ def first_reachable(
     free placements are computed once; only the push's lane changes with the carry."""
     ws = belief.config.workspace
     belief = dataclasses.replace(
-        belief, net_occluded=volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)
+        belief, net_occluded=jnp.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m))
     )
 
     def cmap_above(above_m: float) -> np.ndarray:
@@ -330,7 +330,7 @@ def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig
     face = grasp_point(b, j)
     if face is None:
         return None, f"object {j} has no observed surface"
-    T_grid = np.asarray(b.models.T_world_grid[j], np.float64)
+    T_grid = np.asarray(b.models.T_world_grid, np.float64)[j]
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid  # the grasp pick() will make
     with ctx.timed("pose_generation"):
         heights = carry_heights(b, j, cfg)  # tried in order when nothing is reachable at the lift
@@ -385,8 +385,17 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
     if not 0 <= i < n or int(np.asarray(ctx.belief.models.label)[i]) < 0:
         return _done(ctx, "refused", f"object {i} is not a known object", t0)
 
+    found: list = [None, None]  # (belief, result): the blockers of the belief they were found for
+
     def find() -> tuple[list[int], dict]:
-        return blockers(ctx.belief, ctx.env.camera, i, cfg.lift_m, ctx.floor_band_m, cfg.assumed_max_depth_m)
+        """:func:`blockers` of ``ctx.belief`` (once per belief: a belief is immutable, and only moves change it)."""
+        if found[0] is not ctx.belief:
+            found[:] = (
+                ctx.belief,
+                blockers(ctx.belief, ctx.env.camera, i, cfg.lift_m, ctx.floor_band_m, cfg.assumed_max_depth_m),
+            )
+        hit, details = found[1]
+        return list(hit), dict(details)
 
     with ctx.timed("pose_generation"):
         hit, details = find()

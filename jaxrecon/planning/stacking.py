@@ -66,7 +66,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     the held volume itself; below ``h_lo``, where an observed column's voxel centres were seen free (a silhouette's
     sliver), is the object itself or nothing it moves.
     """
-    T = np.asarray(belief.models.T_world_grid[slot], np.float64)
+    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
         return "the grid is not upright"
     mine = footprint(belief, slot)
