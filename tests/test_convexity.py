@@ -99,6 +99,32 @@ def test_the_lateral_slack_bounds_how_far_a_voxel_centre_lies_from_its_pixels_li
     assert slack * 0.8 < dist.max() <= slack
 
 
+def test_free_points_lie_on_the_nearest_pixels_line_of_sight_at_the_centres_camera_z(paper):
+    """For every workspace centre the point :func:`convexity.free_points` gives projects onto the centre of the
+    pixel the centre falls in (float32, as the labels are computed), at the centre's camera z, within the lateral
+    slack of it; uncertain pixels are those whose float32 and float64 pixels could differ (near a border)."""
+    from jaxrecon.camera import Camera, pixel_of, project
+
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
+        camera = world.camera
+        cfg = PerceptionConfig.for_shelf(world.shelf, camera=camera)
+    ws = cfg.workspace
+    pts, certain = convexity.free_points(ws, cfg.free_camera)
+    assert pts.shape == ws.shape + (3,) and certain.shape == ws.shape and 0.9 < certain.mean() < 1.0
+    assert not pts.flags.writeable and convexity.free_points(ws, cfg.free_camera)[0] is pts  # cached
+    cam = Camera.from_info(camera)
+    centres = ws.centres_np().reshape(-1, 3)
+    uv32, z32 = project(jnp.asarray(centres, jnp.float32), cam)
+    row, col, inside = (np.asarray(a) for a in pixel_of(uv32, cam))
+    uv, z = (np.asarray(a, np.float64) for a in project(jnp.asarray(pts.reshape(-1, 3), jnp.float32), cam))
+    ok = certain.reshape(-1)
+    assert inside[ok].all()
+    np.testing.assert_allclose(uv[ok, 0], col[ok], atol=2e-3)  # on the pixel's centre ray
+    np.testing.assert_allclose(uv[ok, 1], row[ok], atol=2e-3)
+    np.testing.assert_allclose(z[ok], np.asarray(z32)[ok], atol=1e-5)  # at the centre's camera z
+    assert np.linalg.norm(pts.reshape(-1, 3)[ok] - centres[ok], axis=1).max() <= cfg.free_lateral_m + 1e-9
+
+
 def test_perceive_refuses_a_camera_coarser_than_the_belief_assumes(paper):
     with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:
         obs = world.observe()
@@ -107,6 +133,10 @@ def test_perceive_refuses_a_camera_coarser_than_the_belief_assumes(paper):
     tight = dataclasses.replace(cfg, free_lateral_m=0.5 * cfg.free_lateral_m)
     with pytest.raises(CoarseCameraError, match="free_lateral_m"):
         perceive(init_belief(tight), obs)
+    key = list(cfg.free_camera)
+    key[-5] += 0.01  # the camera 1 cm away along world z: not the camera the free points assume
+    with pytest.raises(CoarseCameraError, match="free_camera"):
+        perceive(init_belief(dataclasses.replace(cfg, free_camera=tuple(key))), obs)
 
 
 @pytest.mark.parametrize("name", ["5-2-2", "8-2-3", "11-3-7"])
@@ -119,21 +149,25 @@ def test_cut_columns_hold_no_part_of_their_object(paper, name):
         b = perceive(init_belief(cfg), world.observe())
         m, g = b.models, b.models.grid
         free = ~np.asarray(b.net_occluded)
+        rays = convexity.free_points(cfg.workspace, cfg.free_camera)
         labels = np.asarray(m.label)
-        cleared = 0
+        cleared, by_disks, by_points = 0, 0, 0
         for s in np.flatnonzero(labels >= 0):
-            cut = convexity.excluded_columns(
-                m, int(s), free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, None, False
-            )
-            edge = convexity.excluded_columns(m, int(s), free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m)
-            assert not (edge & ~cut).any()  # the edge disks are some of the disks
+            args = (m, int(s), free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m)
+            cut = convexity.excluded_columns(*args, None, False)
+            edge = convexity.excluded_columns(*args)
+            exact = convexity.excluded_columns(*args, None, False, rays=rays)
+            exact_edge = convexity.excluded_columns(*args, rays=rays)
+            assert not (edge & ~cut).any() and not (exact_edge & ~exact).any()  # the edge disks are some disks
             pts = world.truth.interior_points(int(labels[s]), 0.0)
             T = np.asarray(m.T_world_grid[s], np.float64)
             idx = np.floor(((pts - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
             ins = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
-            assert not cut[idx[ins, 0], idx[ins, 1]].any(), (name, int(s))
+            for c in (cut, exact):
+                assert not c[idx[ins, 0], idx[ins, 1]].any(), (name, int(s))
             cleared += int((np.asarray(volumes.conservative_in_shelf(b))[s] & cut[:, :, None]).sum())
-        assert cleared > 1000
+            by_disks, by_points = by_disks + int(edge.sum()), by_points + int(exact_edge.sum())
+        assert cleared > 1000 and by_points > by_disks  # the exact points cut more columns
 
 
 def test_a_reconstructed_objects_own_free_voxels_cut_its_unseen_back_soundly(paper):

@@ -40,6 +40,10 @@ class PerceptionConfig:
         refuses a frame whose camera's pixels are coarser. The default, 1 cm, covers pixels up to 1.4 cm wide
         there; ``for_shelf(..., camera=)`` computes it for a camera (5.2 mm for the paper's 320 x 320, 90 degree
         camera).
+      free_camera: the static camera whose pixels label free space (:func:`convexity.camera_key`), or None. With
+        it the convexity cut uses each free voxel centre's exact free point on its pixel's line of sight
+        (:func:`convexity.free_points`) instead of a disk of ``free_lateral_m``, and :func:`perceive` refuses
+        frames from another camera. ``for_shelf(..., camera=)`` sets it.
     """
 
     workspace: VoxelGrid
@@ -53,6 +57,7 @@ class PerceptionConfig:
     front_margin_m: float = 0.05
     side_margin_m: float = 0.012
     free_lateral_m: float = 0.01
+    free_camera: tuple[float, ...] | None = None
 
     @staticmethod
     def for_shelf(
@@ -68,6 +73,7 @@ class PerceptionConfig:
             settings["free_lateral_m"] = convexity.lateral_slack_m(
                 camera.intrinsics, camera.T_world_cam, workspace.origin_m, workspace.high_m
             )
+            settings["free_camera"] = convexity.camera_key(camera)
         settings.update(overrides)
         return PerceptionConfig(workspace=workspace, **settings)
 

@@ -26,12 +26,14 @@ since the start, so they bound an object only where it has always stood).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrecon.env import CameraInfo
 from jaxrecon.perception import footprint as observed
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.tsdf import ObjectModels
@@ -43,6 +45,47 @@ POINT_RADIUS_M = 1e-4
 EPS_M = 1e-7
 #: Float32 rounding of the highest seen surface point's height, metres.
 SEEN_TOP_TOL_M = 1e-4
+#: Radius of the disk about a free voxel centre's exact free point (:func:`free_points`), metres. ASSUMPTION: a
+#: pixel's depth is that of the first surface its centre's line of sight meets, to within this much sideways
+#: (renderers draw curved faces as polygons: a 5.5 cm cylinder of 28 slices lies within 0.35 mm of its polygon).
+FREE_POINT_RADIUS_M = 1e-3
+#: A voxel centre projecting within this many pixels of a pixel's border gets no exact free point: its label,
+#: computed in float32, may be the neighbouring pixel's.
+PIXEL_BORDER_PX = 0.01
+
+
+def camera_key(camera: CameraInfo) -> tuple[float, ...]:
+    """A hashable key of a static camera: (width, height, fx, fy, cx, cy, the 16 entries of ``T_world_cam``)."""
+    k = camera.intrinsics
+    T = np.asarray(camera.T_world_cam, np.float64).reshape(-1)
+    return (float(k.width), float(k.height), float(k.fx), float(k.fy), float(k.cx), float(k.cy), *map(float, T))
+
+
+@functools.lru_cache(maxsize=4)
+def free_points(workspace: VoxelGrid, camera: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Where each workspace voxel centre's free label was seen: ((X, Y, Z, 3) float64 world points, metres;
+    (X, Y, Z) bool, certain), for the static camera ``camera`` (:func:`camera_key`).
+
+    A centre is labelled at its nearest pixel (``jaxrecon.camera.pixel_of``), and labelled free when that pixel's
+    depth lies beyond the centre's camera z (:mod:`occlusion`): the pixel's line of sight (through its centre)
+    meets no surface before that z, so its point at that camera z is free. That point is returned; it is
+    certain when the centre projects more than ``PIXEL_BORDER_PX`` from a pixel border (no float32 rounding can
+    then change the pixel). Cached per workspace and camera (read-only arrays)."""
+    w, h, fx, fy, cx, cy = camera[:6]
+    T_world_cam = np.asarray(camera[6:], np.float64).reshape(4, 4)
+    T = np.linalg.inv(T_world_cam)
+    p = workspace.centres_np() @ T[:3, :3].T + T[:3, 3]
+    z = p[..., 2]
+    safe = np.where(np.abs(z) > 1e-9, z, 1e-9)
+    u, v = fx * p[..., 0] / safe + cx, fy * p[..., 1] / safe + cy
+    uc, vc = np.floor(u + 0.5), np.floor(v + 0.5)
+    border = np.minimum(np.abs(u + 0.5 - np.round(u + 0.5)), np.abs(v + 0.5 - np.round(v + 0.5)))
+    certain = (z > 0) & (border > PIXEL_BORDER_PX) & (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
+    ray = np.stack([(uc - cx) / fx * z, (vc - cy) / fy * z, z], axis=-1)
+    world = ray @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    world.flags.writeable = False
+    certain.flags.writeable = False
+    return world, certain
 
 
 def top_lower_bound_m(models: ObjectModels, slot: int, trunc_m: float, free_lateral_m: float) -> float:
@@ -132,6 +175,7 @@ def excluded_columns(
     columns: np.ndarray | None = None,
     edge_only: bool = True,
     use_others: bool = True,
+    rays: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """(X, Y) bool: the columns of ``slot``'s grid that hold no part of its object (module docs), for an upright
     grid of a slot that never moved; all False when nothing can be said (fewer than 2 footprint points, no
@@ -150,9 +194,12 @@ def excluded_columns(
       edge_only: use only the workspace columns (with a free voxel low enough) on the edge of that free set (a
         4-neighbour without one); the disks inside it rarely add a column and cost the most.
       use_others: also the other objects' footprints (their relative poses must be the true ones).
+      rays: optional :func:`free_points` of the camera that labelled ``free`` (with ``free`` only): a free centre
+        with a certain pixel is replaced by its exact free point, a disk of ``FREE_POINT_RADIUS_M``.
 
     Free centres below :func:`top_lower_bound_m` less ``free_lateral_m`` count (the point their pixel saw free is
-    within that of them, so below the object's top).
+    within that of them, so below the object's top); with ``rays``, exact free points below that bound less
+    ``FREE_POINT_RADIUS_M``.
     """
     g = models.grid
     X, Y = g.shape[0], g.shape[1]
@@ -174,14 +221,12 @@ def excluded_columns(
     corners = local @ T[:2, :2].T + T[:2, 3]
     lo, hi = corners.min(axis=0) - free_lateral_m, corners.max(axis=0) + free_lateral_m
     if free is None:
-        xy = own_free_xy(models, slot, z_max, trunc_m, free_lateral_m, edge_only)
+        xy, r_xy = own_free_xy(models, slot, z_max, trunc_m, free_lateral_m, edge_only), free_lateral_m
     else:
-        wo, wv = np.asarray(workspace.origin_m), workspace.voxel_m
-        low = wo[2] + (np.arange(workspace.shape[2]) + 0.5) * wv <= z_max
-        cols = np.asarray(free)[:, :, low].any(axis=2)  # (Xw, Yw): a free centre low enough in the column
-        xy = wo[:2] + (np.argwhere(_edge(cols) if edge_only else cols) + 0.5) * wv
-    disks = [xy[np.all((xy >= lo) & (xy <= hi), axis=1)]]
-    radii = [np.full(len(disks[0]), free_lateral_m)]
+        xy, r_xy = _free_disks(np.asarray(free), workspace, z_max, free_lateral_m, edge_only, rays)
+    keep = np.all((xy >= lo) & (xy <= hi), axis=1)
+    disks = [xy[keep]]
+    radii = [np.broadcast_to(r_xy, (len(xy),))[keep]]
     others = _other_footprints(models, slot) if use_others else []
     for pts in others:
         pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
@@ -214,6 +259,32 @@ def excluded_columns(
     inside = np.zeros(((X + 1) * (Y + 1), m), bool)
     inside[flat] = got[: len(flat)]
     return want & (out | _columns_of(inside.reshape(X + 1, Y + 1, m)))
+
+
+def _free_disks(
+    free: np.ndarray, workspace: VoxelGrid, z_max: float, free_lateral_m: float, edge_only: bool, rays
+) -> tuple[np.ndarray, np.ndarray]:
+    """((N, 2) world xy, (N,) radii, metres) of the disks the workspace's free voxels give :func:`excluded_columns`:
+    without ``rays``, one per column with a free centre at most ``z_max`` high, about the column's centre, radius
+    ``free_lateral_m``; with ``rays`` (:func:`free_points`), one per such voxel of a certain pixel whose exact free
+    point lies at most ``z_max + free_lateral_m - FREE_POINT_RADIUS_M`` high (the top's lower bound less the
+    radius), radius ``FREE_POINT_RADIUS_M``, and one per column for the rest as before. ``edge_only``: only the
+    columns with a usable voxel on the edge of that set of columns."""
+    wo, wv = np.asarray(workspace.origin_m), workspace.voxel_m
+    low = wo[2] + (np.arange(workspace.shape[2]) + 0.5) * wv <= z_max  # (Zw,) centres low enough
+    if rays is None:
+        cols = free[:, :, low].any(axis=2)  # (Xw, Yw): a free centre low enough in the column
+        xy = wo[:2] + (np.argwhere(_edge(cols) if edge_only else cols) + 0.5) * wv
+        return xy, np.full(len(xy), free_lateral_m)
+    pts, certain = rays
+    exact = free & certain & (pts[..., 2] <= z_max + free_lateral_m - FREE_POINT_RADIUS_M)
+    loose = free & ~certain & low[None, None, :]
+    cols = exact.any(axis=2) | loose.any(axis=2)
+    use = _edge(cols) if edge_only else cols
+    exact_xy = pts[exact & use[:, :, None]][:, :2]
+    loose_xy = wo[:2] + (np.argwhere(loose.any(axis=2) & use) + 0.5) * wv
+    radii = np.concatenate([np.full(len(exact_xy), FREE_POINT_RADIUS_M), np.full(len(loose_xy), free_lateral_m)])
+    return np.concatenate([exact_xy, loose_xy]), radii
 
 
 def _edge(cols: np.ndarray) -> np.ndarray:

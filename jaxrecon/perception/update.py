@@ -209,8 +209,8 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
 
 
 class CoarseCameraError(ValueError):
-    """A frame's camera labels free space more loosely than the belief assumes
-    (``PerceptionConfig.free_lateral_m``)."""
+    """A frame's camera labels free space more loosely than the belief assumes (``PerceptionConfig.free_lateral_m``),
+    or is not the static camera the belief's exact free points assume (``PerceptionConfig.free_camera``)."""
 
 
 def perceive(belief: Belief, obs: Observation, T_world_grid_held=None) -> Belief:
@@ -226,8 +226,9 @@ def perceive(belief: Belief, obs: Observation, T_world_grid_held=None) -> Belief
     Raises:
       ShapeError: bad images (shape, dtype, NaN or negative depth, size not matching the camera),
         labels beyond ``n_max``, or a missing or malformed held pose.
-      CoarseCameraError: the camera's pixels are coarser than ``belief.config.free_lateral_m`` assumes (build
-        the configuration with ``PerceptionConfig.for_shelf(shelf, camera=obs.camera)``).
+      CoarseCameraError: the camera's pixels are coarser than ``belief.config.free_lateral_m`` assumes, or the
+        camera is not ``belief.config.free_camera`` (build the configuration with
+        ``PerceptionConfig.for_shelf(shelf, camera=obs.camera)``).
     """
     camera = Camera.from_info(obs.camera)
     depth, seg = check_images(obs.depth_m, obs.seg, camera)
@@ -238,6 +239,12 @@ def perceive(belief: Belief, obs: Observation, T_world_grid_held=None) -> Belief
             f"camera: a free label may lie {slack * 1e3:.1f} mm from what its pixel saw, more than the belief's "
             f"free_lateral_m = {belief.config.free_lateral_m * 1e3:.1f} mm; build the configuration with "
             "PerceptionConfig.for_shelf(shelf, camera=obs.camera)"
+        )
+    key = belief.config.free_camera
+    if key is not None and not np.allclose(convexity.camera_key(obs.camera), key, rtol=0.0, atol=1e-9):
+        raise CoarseCameraError(
+            "camera: not the static camera the belief's free points assume (PerceptionConfig.free_camera); build "
+            "the configuration with PerceptionConfig.for_shelf(shelf, camera=obs.camera)"
         )
     n_max = belief.config.n_max
     if seg.size and seg.max() >= n_max:

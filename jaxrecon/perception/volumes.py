@@ -430,6 +430,7 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
         return
     cfg = belief.config
     free = ~np.asarray(belief.net_occluded)
+    rays = None if cfg.free_camera is None else convexity.free_points(cfg.workspace, cfg.free_camera)
     models = jax.tree.map(np.asarray, belief.models)  # numpy leaves: many small reads below
     for s in todo:
         unseen = cons[s] & (weight[s] == 0) if own[s] else cons[s]  # a reconstructed slot: only its unseen part
@@ -442,8 +443,9 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
             T[s, :3, :3] = np.eye(3)
             m_s = dataclasses.replace(models, T_world_grid=T)
         cut = convexity.excluded_columns(
-            m_s, s, None if own[s] else free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols, use_others=upright
-        )
+            m_s, s, None if own[s] else free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols,
+            use_others=upright, rays=None if own[s] else rays,
+        )  # fmt: skip
         cons[s] &= ~cut[:, :, None]
 
 
