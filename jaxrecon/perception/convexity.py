@@ -223,7 +223,8 @@ def excluded_columns(
     if free is None:
         xy, r_xy = own_free_xy(models, slot, z_max, trunc_m, free_lateral_m, edge_only), free_lateral_m
     else:
-        xy, r_xy = _free_disks(np.asarray(free), workspace, z_max, free_lateral_m, edge_only, rays)
+        toward = hull.mean(axis=0)
+        xy, r_xy = _free_disks(np.asarray(free), workspace, z_max, free_lateral_m, edge_only, rays, toward)
     keep = np.all((xy >= lo) & (xy <= hi), axis=1)
     disks = [xy[keep]]
     radii = [np.broadcast_to(r_xy, (len(xy),))[keep]]
@@ -262,14 +263,16 @@ def excluded_columns(
 
 
 def _free_disks(
-    free: np.ndarray, workspace: VoxelGrid, z_max: float, free_lateral_m: float, edge_only: bool, rays
+    free: np.ndarray, workspace: VoxelGrid, z_max: float, free_lateral_m: float, edge_only: bool, rays, toward
 ) -> tuple[np.ndarray, np.ndarray]:
     """((N, 2) world xy, (N,) radii, metres) of the disks the workspace's free voxels give :func:`excluded_columns`:
     without ``rays``, one per column with a free centre at most ``z_max`` high, about the column's centre, radius
-    ``free_lateral_m``; with ``rays`` (:func:`free_points`), one per such voxel of a certain pixel whose exact free
-    point lies at most ``z_max + free_lateral_m - FREE_POINT_RADIUS_M`` high (the top's lower bound less the
-    radius), radius ``FREE_POINT_RADIUS_M``, and one per column for the rest as before. ``edge_only``: only the
-    columns with a usable voxel on the edge of that set of columns."""
+    ``free_lateral_m``; with ``rays`` (:func:`free_points`), per column, the exact free point nearest to ``toward``
+    (world xy, metres: the observed footprint's centre, where a disk is likeliest to fall inside a hull) of its
+    voxels with a certain pixel whose point lies at most ``z_max + free_lateral_m - FREE_POINT_RADIUS_M`` high (the
+    top's lower bound less the radius), radius ``FREE_POINT_RADIUS_M``, and for the columns without one a disk as
+    before. (Any subset of the disks gives a sound cut; one per column keeps the kernel's size.) ``edge_only``:
+    only the columns with a usable voxel on the edge of that set of columns."""
     wo, wv = np.asarray(workspace.origin_m), workspace.voxel_m
     low = wo[2] + (np.arange(workspace.shape[2]) + 0.5) * wv <= z_max  # (Zw,) centres low enough
     if rays is None:
@@ -281,8 +284,15 @@ def _free_disks(
     loose = free & ~certain & low[None, None, :]
     cols = exact.any(axis=2) | loose.any(axis=2)
     use = _edge(cols) if edge_only else cols
-    exact_xy = pts[exact & use[:, :, None]][:, :2]
-    loose_xy = wo[:2] + (np.argwhere(loose.any(axis=2) & use) + 0.5) * wv
+    sel = exact & use[:, :, None]
+    ij, k = np.nonzero(sel.reshape(-1, sel.shape[2]))  # (column, layer) of each usable exact point
+    cand = pts.reshape(-1, sel.shape[2], 3)[ij, k, :2]
+    order = np.lexsort((np.sum((cand - np.asarray(toward)) ** 2, axis=1), ij))  # by column, nearest first
+    first = order[np.r_[True, ij[order][1:] != ij[order][:-1]]] if len(order) else order
+    exact_xy = cand[first]
+    has_exact = np.zeros(cols.size, bool)
+    has_exact[ij] = True
+    loose_xy = wo[:2] + (np.argwhere(loose.any(axis=2) & use & ~has_exact.reshape(cols.shape)) + 0.5) * wv
     radii = np.concatenate([np.full(len(exact_xy), FREE_POINT_RADIUS_M), np.full(len(loose_xy), free_lateral_m)])
     return np.concatenate([exact_xy, loose_xy]), radii
 
