@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrecon.perception import convexity, order
+from jaxrecon.perception import convexity, memo, order
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.tsdf import ObjectModels
@@ -378,18 +378,37 @@ def _plausible_in_workspace(belief: Belief, exact: bool = True) -> np.ndarray:
     return cover_slots(belief, plausible_volumes(belief), exact)
 
 
+#: How many slots' workspace covers :func:`cover_slots` keeps (72 KB each for the default workspace).
+COVER_CACHE_SIZE = 128
+_cover_cache = memo.ContentCache(COVER_CACHE_SIZE)
+
+
 def cover_slots(belief: Belief, masks, exact: bool = True) -> np.ndarray:
     """(n_max, Xw, Yw, Zw) bool: grid ``masks`` (n_max, X, Y, Z) resampled onto the workspace so as to cover them
     (:func:`in_workspace` with ``cover=True`` and ``exact``); only the slots with a marked voxel are resampled
-    (one compilation per count of such slots), the others all False."""
+    (one compilation per count of such slots), the others all False. A slot's cover depends only on its mask and
+    grid pose: the last :data:`COVER_CACHE_SIZE` are kept by content (:class:`memo.ContentCache`), and only the
+    slots not found there are resampled."""
     cons = np.asarray(masks)
     ws = belief.config.workspace
     out = np.zeros((len(cons),) + ws.shape, bool)
     used = np.flatnonzero(cons.reshape(len(cons), -1).any(axis=1))
-    if len(used):
-        m = belief.models
-        sub = dataclasses.replace(m, T_world_grid=np.asarray(m.T_world_grid)[used])  # numpy: no eager gather
-        out[used] = np.asarray(in_workspace(sub, jnp.asarray(cons[used]), ws, cover=True, exact=exact))
+    if not len(used):
+        return out
+    m = belief.models
+    T = np.asarray(m.T_world_grid)  # numpy: no eager gather
+    keys, todo = {}, []
+    for s in map(int, used):
+        keys[s] = (m.grid, ws, bool(exact), memo.digest(cons[s], T[s]))
+        if keys[s] in _cover_cache:
+            out[s] = _cover_cache.get(keys[s], None)
+        else:
+            todo.append(s)
+    if todo:
+        sub = dataclasses.replace(m, T_world_grid=T[todo])
+        out[todo] = np.asarray(in_workspace(sub, jnp.asarray(cons[todo]), ws, cover=True, exact=exact))
+        for s in todo:
+            _cover_cache.put(keys[s], out[s].copy())
     return out
 
 
@@ -419,7 +438,8 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
     away from the tool) would otherwise stay in the volume to the grid's edge. The own-grid cut is a fact about the
     object's shape in its grid frame (objects are rigid; the grid's z is their upright axis), so a carried grid,
     tilted within the IK's tolerance, is cut as if upright, without the other objects' footprints (whose poses
-    relative to it then mean nothing)."""
+    relative to it then mean nothing). Each slot's cut is kept by the content of every input it depends on (the
+    last :data:`CUT_CACHE_SIZE`, :class:`memo.ContentCache`): most slots' inputs do not change between beliefs."""
     active = np.asarray(belief.models.label) >= 0
     codes = np.asarray(order.status_codes(belief.status))
     weight = np.asarray(belief.models.weight)
@@ -442,11 +462,21 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
             T = np.array(models.T_world_grid)
             T[s, :3, :3] = np.eye(3)
             m_s = dataclasses.replace(models, T_world_grid=T)
-        cut = convexity.excluded_columns(
+        w_s, t_s = m_s.weight[s], m_s.tsdf[s]
+        key = (cfg, s, bool(own[s]), bool(upright), memo.digest(
+            (w_s > 0) & (t_s <= 0), (w_s > 0) & (t_s > 0), m_s.T_world_grid, m_s.footprint_xy, m_s.footprint_h,
+            m_s.label, m_s.seen_top_z[s], cols, np.zeros(0) if own[s] else free,
+        ))  # every input of excluded_columns  # fmt: skip
+        cut = _cut_cache.get(key, lambda: convexity.excluded_columns(
             m_s, s, None if own[s] else free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols,
             use_others=upright, rays=None if own[s] else rays,
-        )  # fmt: skip
+        ))  # fmt: skip
         cons[s] &= ~cut[:, :, None]
+
+
+#: How many slots' convexity cuts :func:`convexity_cut` keeps by content (an (X, Y) bool array each).
+CUT_CACHE_SIZE = 256
+_cut_cache = memo.ContentCache(CUT_CACHE_SIZE)
 
 
 #: Grid voxels behind a row's first surface evidence that :func:`_claimed` gives to its object: with a one-voxel
