@@ -20,8 +20,32 @@ def default_instances() -> Path:
     return repo / DEFAULT_INSTANCES
 
 
+#: Compilations shorter than this are not written to the persistent cache, seconds (JAX's default is 1 s; most of
+#: the planner's kernels compile faster than that, and all of them together take about 50 s).
+JAX_CACHE_MIN_COMPILE_S = 0.05
+
+
+def use_jax_cache(path: str | None) -> None:
+    """Keep compiled JAX programs in the folder ``path`` across runs (JAX's persistent compilation cache), in this
+    process and in the workers it starts (through ``JAX_COMPILATION_CACHE_DIR``); None: leave JAX as configured.
+    The cache is trusted code: use a folder only you can write to."""
+    if not path:
+        return
+    folder = Path(path).expanduser().resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(folder)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", str(JAX_CACHE_MIN_COMPILE_S))
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+    )
+
+
 def cmd_demo(args) -> int:
     """Run one trial (ours on 5-1-1 by default), print its actions and write its record, video and pictures."""
+    use_jax_cache(args.jax_cache)
     from experiments.demo import run_demo
     from experiments.rerun_log import RerunMissing
     from experiments.run import RunError
@@ -72,6 +96,7 @@ def cmd_bench(args) -> int:
 
 def cmd_run(args) -> int:
     """Run (or resume) a sweep of trials into ``--out``."""
+    use_jax_cache(args.jax_cache)
     from experiments.run import run_sweep
 
     instances = args.instances or str(default_instances())
@@ -96,6 +121,9 @@ def cmd_run(args) -> int:
         f"{summary['planned']} already in {summary['trials_file']}"
     )
     return 0
+
+
+JAX_CACHE_HELP = "keep compiled JAX programs in DIR across runs (later runs skip most of the ~50 s of compilation)"
 
 
 def cmd_report(args) -> int:
@@ -126,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     demo.add_argument("--no-video", action="store_true", help="do not record the video (frames cost ~8 ms each)")
     demo.add_argument("--rerun", default=None, metavar="FILE", help="also write a rerun recording (.rrd) to FILE")
+    demo.add_argument("--jax-cache", default=None, metavar="DIR", help=JAX_CACHE_HELP)
     demo.set_defaults(func=cmd_demo)
 
     gen = sub.add_parser("generate", help="generate instances following the paper's distribution")
@@ -158,6 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--ray", default=None, metavar="ADDRESS", help="run on the Ray cluster at ADDRESS instead")
     run.add_argument("--out", required=True, help="output folder (trials.jsonl, sweep.json, logs/)")
     run.add_argument("--timeout-scale", type=float, default=1.0, help="multiplies the paper's timeouts (default 1)")
+    run.add_argument("--jax-cache", default=None, metavar="DIR", help=JAX_CACHE_HELP)
     run.set_defaults(func=cmd_run)
 
     report = sub.add_parser("report", help="Table 1, Fig. 5 and the latency table from a sweep's trials")

@@ -34,3 +34,32 @@ def test_demo_names_an_unknown_algorithm_and_a_missing_instance_file(tmp_path, p
     assert result.returncode == 2 and "nosuch" in result.stderr
     result = run_demo(tmp_path / "missing.json", out=tmp_path)
     assert result.returncode == 2 and "missing.json" in result.stderr
+
+
+CACHE_PROGRAM = """
+import sys
+from experiments.cli import use_jax_cache
+use_jax_cache(sys.argv[1])
+import jax, jax.numpy as jnp
+f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) @ x.T, axis=0))
+f(jnp.ones((96, 96))).block_until_ready()
+"""
+
+
+def test_the_jax_cache_keeps_compiled_programs_across_processes(tmp_path):
+    args = build_parser().parse_args(["run", "--algorithms", "ours", "--out", "o", "--jax-cache", "c"])
+    assert args.jax_cache == "c" and build_parser().parse_args(["demo"]).jax_cache is None
+    assert build_parser().parse_args(["demo", "--jax-cache", "d"]).jax_cache == "d"
+    cache = tmp_path / "jax-cache"
+
+    def entries() -> set:
+        return {p.name for p in cache.rglob("*") if p.is_file()}
+
+    def compile_once() -> set:
+        command = [sys.executable, "-c", CACHE_PROGRAM, str(cache)]
+        r = subprocess.run(command, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return entries()
+
+    first = compile_once()
+    assert first and compile_once() == first  # written by the first process, found (not written again) by the second
