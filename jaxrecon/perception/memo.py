@@ -56,5 +56,9 @@ class ContentCache:
         """Store ``value`` under ``key`` (read-only if an array)."""
         self.get(key, lambda: value)
 
+    def values(self) -> list:
+        """The cached values, least recently used first (no lookup is counted)."""
+        return list(self._entries.values())
+
     def __len__(self) -> int:
         return len(self._entries)

@@ -15,13 +15,13 @@ least ``pad`` voxels from every marked voxel.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxrecon.perception import memo
 from jaxrecon.perception.grid import VoxelGrid
 
 
@@ -104,13 +104,13 @@ def lower_bound(field: DistanceField, points: jax.Array) -> jax.Array:
 
 
 class FieldCache:
-    """The last ``size`` fields built (:func:`build`), found again by content.
+    """The last ``size`` fields built (:func:`build`), found again by content (a :class:`memo.ContentCache`).
 
     A field is a deterministic function of the mask's values, the grid, the pad and the cap, and is immutable,
     so a build with a mask equal (shape and every value) to a cached one's, on the same grid, pad and cap,
     returns the cached field itself. A planner rebuilds its obstacle fields for every belief, and successive
     beliefs often leave a mask unchanged (e.g. while the robot senses an object it holds outside the shelf).
-    Masks are matched by a BLAKE2 digest of their packed bits and their shape. Least recently used first out.
+    Masks are matched by :func:`memo.digest`. Least recently used first out.
 
     Args:
       size: how many fields to keep (0: none, every build is fresh). A field of the default workspace at half its
@@ -118,37 +118,26 @@ class FieldCache:
     """
 
     def __init__(self, size: int = 8):
-        if size < 0:
-            raise ValueError(f"size: expected a count >= 0, got {size}")
-        self.size = int(size)
-        self._entries: dict[tuple, tuple[DistanceField, dict]] = {}
-        self.hits = self.misses = 0
+        self._cache = memo.ContentCache(size)
 
-    @staticmethod
-    def _key(mask: np.ndarray, grid: VoxelGrid, pad: int, cap_m: float) -> tuple:
-        digest = hashlib.blake2b(np.packbits(mask).tobytes(), digest_size=16).digest()
-        return digest, mask.shape, grid, int(pad), float(cap_m)
+    @property
+    def hits(self) -> int:
+        return self._cache.hits
+
+    @property
+    def misses(self) -> int:
+        return self._cache.misses
 
     def build(self, mask, grid: VoxelGrid, pad: int, cap_m: float) -> DistanceField:
         """:func:`build` of ``mask`` (X, Y, Z) bool, or the cached field of an equal mask."""
         mask = np.asarray(mask, bool)
-        key = self._key(mask, grid, pad, cap_m)
-        entry = self._entries.pop(key, None)
-        if entry is None:
-            self.misses += 1
-            entry = (build(mask, grid, pad, cap_m), {})
-        else:
-            self.hits += 1
-        if self.size:
-            self._entries[key] = entry  # most recent last
-            while len(self._entries) > self.size:
-                del self._entries[next(iter(self._entries))]
-        return entry[0]
+        key = (memo.digest(mask), grid, int(pad), float(cap_m))
+        return self._cache.get(key, lambda: (build(mask, grid, pad, cap_m), {}))[0]
 
     def derived(self, field: DistanceField, name: str, compute):
         """``compute(field)``, kept with ``field`` under ``name`` while the field is cached (e.g. its numpy
         copy); computed afresh for a field this cache does not hold."""
-        for f, extra in self._entries.values():
+        for f, extra in self._cache.values():
             if f is field:
                 if name not in extra:
                     extra[name] = compute(field)
@@ -156,4 +145,4 @@ class FieldCache:
         return compute(field)
 
     def __len__(self) -> int:
-        return len(self._entries)
+        return len(self._cache)
