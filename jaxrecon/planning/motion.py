@@ -187,8 +187,8 @@ class MotionPlanner:
         usually rejected after a few of them."""
         if not self._probe(q_start, q_goal):
             return None
-        dense = self.densify(np.vstack([q_start, q_goal]))
-        return dense if np.asarray(self.checker.check(dense).free).all() else None
+        dense, free = self.recheck(np.vstack([q_start, q_goal]))
+        return dense if free.all() else None
 
     def _probe(self, q_a: np.ndarray, q_b: np.ndarray) -> bool:
         """Whether up to ``STRAIGHT_PROBES`` points of the line ``q_a``-``q_b`` (spaced as :meth:`densify` would
@@ -214,8 +214,8 @@ class MotionPlanner:
                 continue
             if not (self._probe(q_start, q_via) and self._probe(q_via, q_goal)):
                 continue
-            dense = self.densify(np.vstack([q_start, q_via, q_goal]))
-            if np.asarray(self.checker.check(dense).free).all():
+            dense, free = self.recheck(np.vstack([q_start, q_via, q_goal]))
+            if free.all():
                 return dense
         return None
 
