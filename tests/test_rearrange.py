@@ -79,36 +79,44 @@ def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_fro
     free = reachable_placements(b, 0, sweep | cone, cfg, ctx.floor_band_m)
     assert free.shape == (len(cfg.yaws), *b.config.workspace.shape[:2])
     assert 0 < free.sum() < free.size
-    # Reference: the kernel placed at every cell from the front row up to the placement covers no blocked cell;
-    # off-map cells count as blocked except in front of the opening (row < 0).
-    cleared = volumes.floor_cleared(b.net_occluded, ctx.floor_band_m, b.config.workspace.voxel_m)
-    cmap = np.asarray(
-        placement.collision_map(
-            dataclasses.replace(b, net_occluded=cleared),
-            0,
-            sweep | cone,
-            wall_margin_m=cfg.wall_margin_m,
-            clearance_m=cfg.clearance_m,
-        )
+    # Reference: the kernel at the placement covers no blocked cell of the map with the avoided region, and placed
+    # at every cell from the front row up to the placement none of the map without it (the push may cross the
+    # region, which is free space to pass through); off-map cells count as blocked except in front of the opening.
+    cleared = dataclasses.replace(
+        b, net_occluded=volumes.floor_cleared(b.net_occluded, ctx.floor_band_m, b.config.workspace.voxel_m)
     )
+    kw = dict(wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m)
+    cmap = np.asarray(placement.collision_map(cleared, 0, sweep | cone, **kw))
+    lane = np.asarray(placement.collision_map(cleared, 0, None, **kw))
     kernels = np.asarray(placement.footprints(b.models, 0, np.asarray(cfg.yaws), masks=volumes.plausible_volumes(b)))
     c = (kernels.shape[1] - 1) // 2
     X, Y = cmap.shape
 
-    def covers_blocked(k, i, j, final):
+    def covers_blocked(m, k, i, j, final):
         for a, bb in zip(*np.nonzero(kernels[k])):
             p, q = i + a - c, j + bb - c
-            if not 0 <= q < Y or p >= X or (p < 0 and final) or (p >= 0 and cmap[p, q]):
+            if not 0 <= q < Y or p >= X or (p < 0 and final) or (p >= 0 and m[p, q]):
                 return True
         return False
 
     rng = np.random.default_rng(0)
     cells = np.argwhere(free)
     for k, i, j in cells[rng.choice(len(cells), size=min(25, len(cells)), replace=False)]:
-        assert not covers_blocked(k, i, j, True)
-        assert not any(covers_blocked(k, i2, j, False) for i2 in range(-c - 1, i))
+        assert not covers_blocked(cmap, k, i, j, True)
+        assert not any(covers_blocked(lane, k, i2, j, False) for i2 in range(-c - 1, i))
     # No free placement puts the reference point on a column of the avoided region.
     assert not np.any(free & (sweep | cone).any(axis=2)[None])
+    # A slab across part of the opening: avoided, the push may cross it; as an obstacle, it blocks the push too,
+    # so fewer placements (those behind it are lost), each one of the others.
+    slab = np.zeros_like(sweep)
+    slab[:4, 30:50] = True
+    crossed = reachable_placements(b, 0, slab, cfg, ctx.floor_band_m)
+    blocked = reachable_placements(b, 0, np.zeros_like(slab), cfg, ctx.floor_band_m, obstacles=slab)
+    assert blocked.sum() < crossed.sum() and not (blocked & ~crossed).any()
+    slab_map = np.asarray(placement.collision_map(cleared, 0, slab, **kw))
+    lost = np.argwhere(crossed & ~blocked)
+    for k, i, j in lost[rng.choice(len(lost), size=min(10, len(lost)), replace=False)]:  # each: its push meets it
+        assert any(covers_blocked(slab_map, k, i2, j, False) for i2 in range(-c - 1, i))
 
 
 def _cons(b):
@@ -288,11 +296,16 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
         wall = np.zeros(ws.shape, bool)
         wall[:3, :, :6] = True  # rows 0-2 (x < 3 cm), every column, 0-6 cm high
         cfg = RearrangeConfig()
-        assert not reachable_placements(b, j, wall, cfg, ctx.floor_band_m).any()
+        none = np.zeros_like(wall)
+        assert not reachable_placements(b, j, none, cfg, ctx.floor_band_m, obstacles=wall).any()
         assert carry_heights(b, j, cfg) == list(cfg.carry_m)  # 12 cm + 14 cm + 1 cm fits under the 30 cm ceiling
-        low = [h for h in (0.04, 0.06) if reachable_placements(b, j, wall, cfg, ctx.floor_band_m, carry_m=h).any()]
+        low = [
+            h
+            for h in (0.04, 0.06)
+            if reachable_placements(b, j, none, cfg, ctx.floor_band_m, carry_m=h, obstacles=wall).any()
+        ]
         assert low == []
-        free = reachable_placements(b, j, wall, cfg, ctx.floor_band_m, carry_m=0.08)
+        free = reachable_placements(b, j, none, cfg, ctx.floor_band_m, carry_m=0.08, obstacles=wall)
         assert free.any()
         # Reference walk: the final kernel clears the full map, every kernel on the way in clears the lane's map.
         cleared = dataclasses.replace(
@@ -320,7 +333,7 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
         for k, i, jj in cells[np.random.default_rng(0).choice(len(cells), size=min(15, len(cells)), replace=False)]:
             assert not covers(cmap, k, i, jj, True)
             assert not any(covers(lane, k, i2, jj, False) for i2 in range(-c - 1, i))
-        goal, why = plan_placement(ctx, j, wall, cfg)
+        goal, why = plan_placement(ctx, j, none, cfg, obstacles=wall)
         assert goal is not None, why
         assert goal.carry_m == 0.08 and goal.T_carry is not None
         np.testing.assert_allclose(goal.T_carry[2, 3] - goal.T_rest[2, 3], 0.08)

@@ -254,26 +254,30 @@ def _corridor_obstacles(belief: Belief, i: int, cons_ws, lift_m: float, corridor
 
 def reachable_placements(
     belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float = 0.0,
-    carry_m: float | None = None,
+    carry_m: float | None = None, obstacles: np.ndarray | None = None,
 ) -> np.ndarray:  # fmt: skip
     """(K, X, Y) bool: the free placements (reference point on map cell (i, j) at ``cfg.yaws[k]``) of ``slot``
     whose footprint, pushed along -x out of the shelf, meets no blocked cell on the way.
 
-    The collision map blocks every other object's conservative volume, never-observed-free space, ``avoid``
-    ((X, Y, Z) workspace mask) and the wall margins, grown by ``clearance_m``. Cells in front of the opening
-    count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the assumption of
-    :func:`volumes.floor_cleared` (the planner's ``floor_band_m``).
+    The collision map blocks every other object's conservative volume, never-observed-free space, ``obstacles``
+    (optional (X, Y, Z) workspace mask of further occupied space) and the wall margins, grown by
+    ``clearance_m``. The final footprint must also keep out of ``avoid`` ((X, Y, Z) workspace mask: where the
+    placed object must not stay, such as the next target's sweep and vision cone), which the push may cross: it
+    is space the map already holds free or blocked, and the object only passes through. Cells in front of the
+    opening count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the
+    assumption of :func:`volumes.floor_cleared` (the planner's ``floor_band_m``).
 
     ``carry_m`` (metres above the rest): the push is made that high (:attr:`grasping.PlaceGoal.T_carry`), so on
     the way only what reaches above the carried object's bottom, less ``clearance_m``, blocks it (the same map
     over those layers only); the placement's own cells stay free floor to top. None: at the rest's height, every
     layer blocks (the object is carried at its lift, a hair above the rest)."""
-    return first_reachable(belief, slot, avoid, cfg, floor_band_m, [carry_m])[0]
+    return first_reachable(belief, slot, avoid, cfg, floor_band_m, [carry_m], obstacles)[0]
 
 
 def first_reachable(
-    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float, carries
-) -> tuple[np.ndarray, float | None]:
+    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float, carries,
+    obstacles: np.ndarray | None = None,
+) -> tuple[np.ndarray, float | None]:  # fmt: skip
     """(free (K, X, Y), its carry): :func:`reachable_placements` at each of ``carries`` (None or metres) in
     order, the first with a reachable placement (else all False and None). The full map, the kernels and the
     free placements are computed once; only the push's lane changes with the carry."""
@@ -281,16 +285,18 @@ def first_reachable(
     belief = dataclasses.replace(
         belief, net_occluded=jnp.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m))
     )
+    occupied = None if obstacles is None else jnp.asarray(obstacles)
 
-    def cmap_above(above_m: float) -> np.ndarray:
+    def cmap_above(above_m: float, extra=occupied) -> np.ndarray:
         return np.asarray(
             placement.collision_map(
-                belief, int(slot), jnp.asarray(avoid), wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m,
+                belief, int(slot), extra, wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m,
                 above_m=above_m,
             )
         )  # fmt: skip
 
-    cmap = cmap_above(0.0)
+    stay_out = jnp.asarray(avoid) if occupied is None else jnp.stack([jnp.asarray(avoid), occupied])
+    cmap = cmap_above(0.0, stay_out)  # where the object may stay; its push may cross ``avoid``
     kernels = placement.footprints(
         belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief)
     )
@@ -301,8 +307,9 @@ def first_reachable(
     for carry in carries:
         if not on_floor.any():  # no free placement at all: no carry helps
             break
-        lane = cmap
-        if carry is not None:
+        if carry is None:
+            lane = cmap_above(0.0)
+        else:
             if bottom_m is None:
                 bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
             lane = cmap_above(max(0.0, bottom_m + carry - cfg.clearance_m - ws.origin_m[2]))
@@ -324,8 +331,11 @@ def carry_heights(belief: Belief, slot: int, cfg: RearrangeConfig) -> list[float
     return sorted(h for h in cfg.carry_m if h > cfg.lift_m and top_m + h + cfg.clearance_m <= ws.high_m[2])
 
 
-def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig) -> tuple[PlaceGoal | None, str]:
-    """A placement of ``j`` (not yet picked) validated by IK with the grasp its pick will use, or (None, why)."""
+def plan_placement(
+    ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig, obstacles: np.ndarray | None = None
+) -> tuple[PlaceGoal | None, str]:
+    """A placement of ``j`` (not yet picked) validated by IK with the grasp its pick will use, or (None, why).
+    ``avoid``, ``obstacles``: (X, Y, Z) workspace masks, as for :func:`reachable_placements`."""
     b = ctx.belief
     face = grasp_point(b, j)
     if face is None:
@@ -334,7 +344,7 @@ def plan_placement(ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid  # the grasp pick() will make
     with ctx.timed("pose_generation"):
         heights = carry_heights(b, j, cfg)  # tried in order when nothing is reachable at the lift
-        free, carry = first_reachable(b, j, avoid, cfg, ctx.floor_band_m, [None, *heights])
+        free, carry = first_reachable(b, j, avoid, cfg, ctx.floor_band_m, [None, *heights], obstacles)
         drawn = placement.sample_placements(
             jnp.asarray(free), cfg.samples, ctx.split_key(), np.asarray(cfg.yaws), b.config.workspace
         )
