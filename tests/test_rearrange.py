@@ -12,7 +12,8 @@ import pytest
 from jaxrecon.perception import order
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning.primitives import Planner, rearrange, reconstruct, slot_points
-from jaxrecon.planning.rearrange import RearrangeConfig, blockers, reachable_placements, sweep_and_cone
+from jaxrecon.planning.reach import reachable_placements
+from jaxrecon.planning.rearrange import RearrangeConfig, blockers, sweep_and_cone
 from sims.geometry import points_inside
 from sims.instances import Instance, ObjectSpec
 from sims.world import World
@@ -283,7 +284,8 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
     move executes the carry with zero ground-truth collisions, the object set down where planned."""
     from jaxrecon.perception import volumes
     from jaxrecon.planning import placement
-    from jaxrecon.planning.rearrange import carry_heights, move_object, plan_placement
+    from jaxrecon.planning.reach import carry_heights
+    from jaxrecon.planning.rearrange import move_object, plan_placement
 
     front = ObjectSpec("box", (0.06, 0.0, 0.061), 0.0, size=(0.05, 0.05, 0.12))
     instance = Instance(name="one-box", n_objects=1, level=1, objects=(front,))
@@ -347,3 +349,42 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
         now = world.truth.object_poses()[0]
         np.testing.assert_allclose(now[:3, 3], expected[:3, 3], atol=3e-3)  # where planned, within IK error
         assert abs(now[2, 3] - z0) < 2e-3  # set down on the floor
+
+
+def test_make_room_moves_another_object_out_of_the_way_of_a_blocker_with_no_placement(paper):
+    """Two reconstructed boxes; the placement must keep out of everything but a 12 cm strip, where box K stands at
+    the front: blocker J has no placement (no carry here), and has some with K gone. ``make_room`` moves K deeper
+    into the strip, out of the lane of J's front-most placement, with zero ground-truth collisions; then J has a
+    placement."""
+    from jaxrecon.planning.rearrange import make_room, plan_placement
+
+    box = dict(size=(0.06, 0.06, 0.09))
+    objects = (ObjectSpec("box", (0.05, 0.25, 0.046), 0.0, **box), ObjectSpec("box", (0.05, -0.20, 0.046), 0.0, **box))
+    instance = Instance(name="room", n_objects=2, level=1, objects=objects)
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        slots = np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)
+        y = np.asarray(ctx.belief.models.T_world_grid)[slots, 1, 3]
+        k, j = int(slots[np.argmax(y)]), int(slots[np.argmin(y)])
+        for s in (k, j):
+            r = reconstruct(ctx, s)
+            assert r.status == "ok", r.reason
+        ws = ctx.belief.config.workspace
+        strip = slice(59, 71)  # y from 0.19 to 0.31 m
+        avoid = np.ones(ws.shape, bool)
+        avoid[:, strip] = False
+        cfg = RearrangeConfig(carry_m=())
+        goal, why = plan_placement(ctx, j, avoid, cfg)
+        assert goal is None and why.startswith(f"no free placement of object {j}")
+        k_before = world.truth.object_poses()[0].copy()
+        moved = {}
+        room, why = make_room(ctx, j, avoid, moved, cfg)
+        assert (room, why) == (k, "")
+        assert list(moved) == [k]
+        assert world.audit.collisions == [] and world.held is None
+        k_now = world.truth.object_poses()[0]
+        assert k_now[0, 3] > k_before[0, 3] + 0.05  # deeper in the strip
+        assert 0.19 < k_now[1, 3] < 0.31
+        goal, why = plan_placement(ctx, j, avoid, cfg)
+        assert goal is not None, why
+        assert 0.19 < goal.T_world_grid[1, 3] < 0.31

@@ -42,12 +42,8 @@ from jaxrecon.planning.primitives import (
     slot_points,
     tcp_pose,
 )
-from jaxrecon.planning.rearrange import (
-    RearrangeConfig,
-    move_object,
-    plan_placement,
-    reachable_placements,
-)
+from jaxrecon.planning.reach import reachable_placements
+from jaxrecon.planning.rearrange import RearrangeConfig, move_object, plan_placement
 from jaxrecon.planning.sensing import _done, _reset
 
 #: Random: at most this many attempts (primitive calls, refused or not) per object, ``RANDOM_ATTEMPTS * n``.
@@ -298,7 +294,7 @@ def move_choices(
     sets allow) and estimate what each move reveals (:func:`revealed_counts`).
 
     Placements: uniform draws (``placement.sample_placements``) from each object's reachable free placements
-    (``rearrange.reachable_placements``, nothing extra avoided). Target: the hideable occlusion
+    (``reach.reachable_placements``, nothing extra avoided). Target: the hideable occlusion
     (``volumes.hideable_occluded``, workspace voxel centres); occluders: every known object's plausible volume
     (``volumes.plausible_volumes``, object-grid voxel centres) at its belief pose, the moved one's at the placement.
 

@@ -29,7 +29,6 @@ from jaxrecon.planning import placement
 from jaxrecon.planning.grasping import (
     GraspConfig,
     PlaceGoal,
-    cons_in_shelf,
     pick,
     place,
     place_poses,
@@ -42,11 +41,11 @@ from jaxrecon.planning.primitives import (
     PrimitiveResult,
     extraction_hits,
     grasp_point,
-    slot_points,
     tcp_pose,
     with_grasp_cuts,
     workspace_cons,
 )
+from jaxrecon.planning.reach import carry_heights, first_reachable
 from jaxrecon.planning.sensing import _done, _reset, go_home, holding, settle
 
 
@@ -61,6 +60,11 @@ class RearrangeConfig(GraspConfig):
     clearance_m: float = 0.01  # obstacles grown by this much in the collision map
     wall_margin_m: float = 0.01  # floor border kept clear at the back and side walls
     goal_seeds: int = 48  # random IK seeds of a placement's family
+    #: Per ``rearrange`` call, at most this many moves of objects that are not blockers, to open floor for a
+    #: blocker that has no placement (:func:`make_room`; the paper: "it may also move other reconstructed objects
+    #: outside this region to open space for placements"); 0 never.
+    room_moves: int = 2
+    room_tries: int = 3  # per such move, at most this many objects tried (most room opened first)
     #: Heights (metres above the rest) at which an object is carried in over lower objects when no placement is
     #: reachable at its lift (:func:`carry_heights`, :attr:`grasping.PlaceGoal.T_carry`); () never.
     carry_m: tuple = (0.04, 0.06, 0.08, 0.10, 0.12, 0.14)
@@ -252,85 +256,6 @@ def _corridor_obstacles(belief: Belief, i: int, cons_ws, lift_m: float, corridor
     return out
 
 
-def reachable_placements(
-    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float = 0.0,
-    carry_m: float | None = None, obstacles: np.ndarray | None = None,
-) -> np.ndarray:  # fmt: skip
-    """(K, X, Y) bool: the free placements (reference point on map cell (i, j) at ``cfg.yaws[k]``) of ``slot``
-    whose footprint, pushed along -x out of the shelf, meets no blocked cell on the way.
-
-    The collision map blocks every other object's conservative volume, never-observed-free space, ``obstacles``
-    (optional (X, Y, Z) workspace mask of further occupied space) and the wall margins, grown by
-    ``clearance_m``. The final footprint must also keep out of ``avoid`` ((X, Y, Z) workspace mask: where the
-    placed object must not stay, such as the next target's sweep and vision cone), which the push may cross: it
-    is space the map already holds free or blocked, and the object only passes through. Cells in front of the
-    opening count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the
-    assumption of :func:`volumes.floor_cleared` (the planner's ``floor_band_m``).
-
-    ``carry_m`` (metres above the rest): the push is made that high (:attr:`grasping.PlaceGoal.T_carry`), so on
-    the way only what reaches above the carried object's bottom, less ``clearance_m``, blocks it (the same map
-    over those layers only); the placement's own cells stay free floor to top. None: at the rest's height, every
-    layer blocks (the object is carried at its lift, a hair above the rest)."""
-    return first_reachable(belief, slot, avoid, cfg, floor_band_m, [carry_m], obstacles)[0]
-
-
-def first_reachable(
-    belief: Belief, slot: int, avoid: np.ndarray, cfg: RearrangeConfig, floor_band_m: float, carries,
-    obstacles: np.ndarray | None = None,
-) -> tuple[np.ndarray, float | None]:  # fmt: skip
-    """(free (K, X, Y), its carry): :func:`reachable_placements` at each of ``carries`` (None or metres) in
-    order, the first with a reachable placement (else all False and None). The full map, the kernels and the
-    free placements are computed once; only the push's lane changes with the carry."""
-    ws = belief.config.workspace
-    belief = dataclasses.replace(
-        belief, net_occluded=jnp.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m))
-    )
-    occupied = None if obstacles is None else jnp.asarray(obstacles)
-
-    def cmap_above(above_m: float, extra=occupied) -> np.ndarray:
-        return np.asarray(
-            placement.collision_map(
-                belief, int(slot), extra, wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m,
-                above_m=above_m,
-            )
-        )  # fmt: skip
-
-    stay_out = jnp.asarray(avoid) if occupied is None else jnp.stack([jnp.asarray(avoid), occupied])
-    cmap = cmap_above(0.0, stay_out)  # where the object may stay; its push may cross ``avoid``
-    kernels = placement.footprints(
-        belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief)
-    )
-    c = (kernels.shape[1] - 1) // 2
-    on_floor = np.asarray(placement.free_placements(cmap, kernels))
-    bottom_m = None
-    free, carry = np.zeros_like(on_floor), None
-    for carry in carries:
-        if not on_floor.any():  # no free placement at all: no carry helps
-            break
-        if carry is None:
-            lane = cmap_above(0.0)
-        else:
-            if bottom_m is None:
-                bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
-            lane = cmap_above(max(0.0, bottom_m + carry - cfg.clearance_m - ws.origin_m[2]))
-        # 2c + 1 free rows in front of the opening; the push starts at ext row c, the first whose kernel lies
-        # wholly in ext (free_placements counts cells beyond the map as blocked); map row 0 is ext row 2c + 1.
-        ext = np.vstack([np.zeros((2 * c + 1, lane.shape[1]), bool), lane])
-        swept = np.logical_and.accumulate(np.asarray(placement.free_placements(ext, kernels))[:, c:], axis=1)
-        free = on_floor & swept[:, c + 1 :]
-        if free.any():
-            return free, carry
-    return free, None
-
-
-def carry_heights(belief: Belief, slot: int, cfg: RearrangeConfig) -> list[float]:
-    """The carry heights of ``cfg.carry_m`` (metres above the rest) at which ``slot``'s volume, lifted, keeps
-    ``clearance_m`` below the workspace's top (the shelf's ceiling), lowest first."""
-    ws = belief.config.workspace
-    top_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].max()) + ws.voxel_m / 2
-    return sorted(h for h in cfg.carry_m if h > cfg.lift_m and top_m + h + cfg.clearance_m <= ws.high_m[2])
-
-
 def plan_placement(
     ctx: Planner, j: int, avoid: np.ndarray, cfg: RearrangeConfig, obstacles: np.ndarray | None = None
 ) -> tuple[PlaceGoal | None, str]:
@@ -416,7 +341,8 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         return _done(ctx, "refused", f"blockers {unrec} of object {i} are not reconstructed", t0, **details)
     moved: dict = {}
     details["moved"] = moved
-    bound = 2 * len(hit) + 1
+    bound = 2 * len(hit) + 1 + cfg.room_moves
+    room_moves = 0
     for _ in range(bound):  # each round moves one object, never one twice: bounded by the objects in the shelf
         with ctx.timed("pose_generation"):
             sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera, i)
@@ -431,6 +357,13 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         if why:
             return _done(ctx, "failed", why, t0, **details)
         goal, why = plan_placement(ctx, j, sweep | cone | cons_ws[i], cfg)
+        if goal is None and room_moves < cfg.room_moves:
+            k, room_why = make_room(ctx, j, sweep | cone | cons_ws[i], moved, cfg)
+            if k >= 0:  # another object moved out of j's way: plan j again on the next round
+                room_moves += 1
+                details.setdefault("room", []).append(k)
+                continue
+            why = f"{why}; {room_why}"
         if goal is None:
             return _done(ctx, "failed", why, t0, **details)
         why = move_object(ctx, j, goal, cfg)
@@ -441,6 +374,75 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         yaw = math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0])
         moved[j] = (float(x), float(y), float(yaw))
     return _done(ctx, "failed", f"blockers of object {i} remain after {bound} moves", t0, **details)
+
+
+def _without(belief: Belief, k: int) -> Belief:
+    """``belief`` with slot ``k`` inactive: the floor as it would be with object ``k`` gone (a reconstructed
+    object's own place was seen free while it was out for sensing)."""
+    label = np.asarray(belief.models.label).copy()
+    label[k] = -1
+    return dataclasses.replace(belief, models=dataclasses.replace(belief.models, label=jnp.asarray(label)))
+
+
+def _push_lane(belief: Belief, j: int, free: np.ndarray, cfg: RearrangeConfig) -> np.ndarray:
+    """(X, Y, Z) bool: the workspace columns that ``j``'s footprint crosses when pushed in straight to the
+    front-most of the ``free`` (K, X, Y) placements (the shortest lane; the first yaw and column of that row), from
+    the opening to that placement, floor to top (a voxel of slack each side)."""
+    ws = belief.config.workspace
+    cells = np.argwhere(free)
+    k, x, y = (int(v) for v in cells[np.lexsort((cells[:, 2], cells[:, 0], cells[:, 1]))[0]])
+    kernel = np.asarray(placement.footprints(belief.models, j, jnp.asarray(cfg.yaws), cell_m=ws.voxel_m))[k]
+    c = (kernel.shape[0] - 1) // 2
+    rows, cols = np.nonzero(kernel)
+    lane = np.zeros(ws.shape, bool)
+    lane[: max(0, x + rows.max() - c + 2), max(0, y + cols.min() - c - 1) : max(0, y + cols.max() - c + 2)] = True
+    return lane
+
+
+def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: RearrangeConfig) -> tuple[int, str]:
+    """Move one reconstructed object out of the way of ``j``'s placement: (the object moved, "") or (-1, why not).
+
+    Tried: reconstructed objects other than ``j`` whose volume is outside ``avoid`` ((X, Y, Z) workspace mask, the
+    region the placement must keep out of), not moved yet (``moved``), whose own extraction is clear, and without
+    which ``j`` would have reachable placements (:func:`reach.first_reachable` on the belief without them), most
+    such placements first, at most ``cfg.room_tries``. Each is placed outside ``avoid`` and out of the lane of the
+    front-most of ``j``'s placements that its going opens (:func:`_push_lane`), validated by IK, and moved like a
+    blocker (:func:`move_object`). The caller plans ``j`` again on the new belief."""
+    b = ctx.belief
+    codes = np.asarray(order.status_codes(b.status))
+    cons_ws = workspace_cons(b)
+    labels = np.asarray(b.models.label)
+    gains = []
+    with ctx.timed("pose_generation"):
+        heights = carry_heights(b, j, cfg)
+        for k in np.flatnonzero((labels >= 0) & (codes == order.RECONSTRUCTED)):
+            k = int(k)
+            if k == j or k in moved or (cons_ws[k] & avoid).any():
+                continue
+            free, _ = first_reachable(_without(b, k), j, avoid, cfg, ctx.floor_band_m, [None, *heights])
+            if free.any():
+                gains.append((int(free.sum()), k, free))
+    if not gains:
+        return -1, f"no other object's move opens a placement of object {j}"
+    whys = []
+    for _, k, free in sorted(gains, key=lambda g: (-g[0], g[1]))[: cfg.room_tries]:
+        first, why = _movable_first(ctx, k, j, moved, cfg)
+        if why or first != k:
+            whys.append(f"object {k}: {why or f'object {first} is in its way'}")
+            continue
+        with ctx.timed("pose_generation"):
+            lane = _push_lane(b, j, free, cfg)
+        goal, why = plan_placement(ctx, k, avoid | lane, cfg)
+        if goal is None:
+            whys.append(f"object {k}: {why}")
+            continue
+        why = move_object(ctx, k, goal, cfg)
+        if why:
+            return -1, f"moving object {k} to make room for object {j}: {why}"
+        x, y = goal.T_world_grid[:2, 3]
+        moved[k] = (float(x), float(y), math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0]))
+        return k, ""
+    return -1, f"no room made for object {j}: " + "; ".join(whys)
 
 
 def _movable_first(ctx: Planner, j: int, i: int, moved: dict, cfg: RearrangeConfig) -> tuple[int, str]:

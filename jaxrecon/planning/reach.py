@@ -1,0 +1,102 @@
+"""Which placements of an object its way in reaches (paper section 5's placement sampling, the reachability part).
+
+A placement (reference point on a floor-map cell, at one of the yaws) is free when the object's footprint there
+meets no blocked cell of the collision map (:func:`jaxrecon.planning.placement.collision_map`), and reachable
+when the footprint, pushed straight along +x from in front of the opening, meets none on the way either; when
+no placement is reachable at the object's lift, it may be carried in higher, over lower objects
+(:func:`carry_heights`). The placement search of :mod:`jaxrecon.planning.rearrange` samples from these sets;
+every motion it then plans is checked densely like any other. ``cfg`` is a ``rearrange.RearrangeConfig`` (its
+yaws, clearances and lift).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxrecon.perception import volumes
+from jaxrecon.perception.belief import Belief
+from jaxrecon.planning import placement
+from jaxrecon.planning.grasping import cons_in_shelf
+from jaxrecon.planning.primitives import slot_points
+
+
+def reachable_placements(
+    belief: Belief, slot: int, avoid: np.ndarray, cfg, floor_band_m: float = 0.0,
+    carry_m: float | None = None, obstacles: np.ndarray | None = None,
+) -> np.ndarray:  # fmt: skip
+    """(K, X, Y) bool: the free placements (reference point on map cell (i, j) at ``cfg.yaws[k]``) of ``slot``
+    whose footprint, pushed along -x out of the shelf, meets no blocked cell on the way.
+
+    The collision map blocks every other object's conservative volume, never-observed-free space, ``obstacles``
+    (optional (X, Y, Z) workspace mask of further occupied space) and the wall margins, grown by
+    ``clearance_m``. The final footprint must also keep out of ``avoid`` ((X, Y, Z) workspace mask: where the
+    placed object must not stay, such as the next target's sweep and vision cone), which the push may cross: it
+    is space the map already holds free or blocked, and the object only passes through. Cells in front of the
+    opening count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the
+    assumption of :func:`volumes.floor_cleared` (the planner's ``floor_band_m``).
+
+    ``carry_m`` (metres above the rest): the push is made that high (:attr:`grasping.PlaceGoal.T_carry`), so on
+    the way only what reaches above the carried object's bottom, less ``clearance_m``, blocks it (the same map
+    over those layers only); the placement's own cells stay free floor to top. None: at the rest's height, every
+    layer blocks (the object is carried at its lift, a hair above the rest)."""
+    return first_reachable(belief, slot, avoid, cfg, floor_band_m, [carry_m], obstacles)[0]
+
+
+def first_reachable(
+    belief: Belief, slot: int, avoid: np.ndarray, cfg, floor_band_m: float, carries,
+    obstacles: np.ndarray | None = None,
+) -> tuple[np.ndarray, float | None]:  # fmt: skip
+    """(free (K, X, Y), its carry): :func:`reachable_placements` at each of ``carries`` (None or metres) in
+    order, the first with a reachable placement (else all False and None). The full map, the kernels and the
+    free placements are computed once; only the push's lane changes with the carry."""
+    ws = belief.config.workspace
+    belief = dataclasses.replace(
+        belief, net_occluded=jnp.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m))
+    )
+    occupied = None if obstacles is None else jnp.asarray(obstacles)
+
+    def cmap_above(above_m: float, extra=occupied) -> np.ndarray:
+        return np.asarray(
+            placement.collision_map(
+                belief, int(slot), extra, wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m,
+                above_m=above_m,
+            )
+        )  # fmt: skip
+
+    stay_out = jnp.asarray(avoid) if occupied is None else jnp.stack([jnp.asarray(avoid), occupied])
+    cmap = cmap_above(0.0, stay_out)  # where the object may stay; its push may cross ``avoid``
+    kernels = placement.footprints(
+        belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief)
+    )
+    c = (kernels.shape[1] - 1) // 2
+    on_floor = np.asarray(placement.free_placements(cmap, kernels))
+    bottom_m = None
+    free, carry = np.zeros_like(on_floor), None
+    for carry in carries:
+        if not on_floor.any():  # no free placement at all: no carry helps
+            break
+        if carry is None:
+            lane = cmap_above(0.0)
+        else:
+            if bottom_m is None:
+                bottom_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].min()) - ws.voxel_m / 2
+            lane = cmap_above(max(0.0, bottom_m + carry - cfg.clearance_m - ws.origin_m[2]))
+        # 2c + 1 free rows in front of the opening; the push starts at ext row c, the first whose kernel lies
+        # wholly in ext (free_placements counts cells beyond the map as blocked); map row 0 is ext row 2c + 1.
+        ext = np.vstack([np.zeros((2 * c + 1, lane.shape[1]), bool), lane])
+        swept = np.logical_and.accumulate(np.asarray(placement.free_placements(ext, kernels))[:, c:], axis=1)
+        free = on_floor & swept[:, c + 1 :]
+        if free.any():
+            return free, carry
+    return free, None
+
+
+def carry_heights(belief: Belief, slot: int, cfg) -> list[float]:
+    """The carry heights of ``cfg.carry_m`` (metres above the rest) at which ``slot``'s volume, lifted, keeps
+    ``clearance_m`` below the workspace's top (the shelf's ceiling), lowest first."""
+    ws = belief.config.workspace
+    top_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].max()) + ws.voxel_m / 2
+    return sorted(h for h in cfg.carry_m if h > cfg.lift_m and top_m + h + cfg.clearance_m <= ws.high_m[2])
