@@ -173,6 +173,40 @@ def test_home_free_shelf_and_object_hits_and_the_suction_exemption(boxes):
         checker.update(belief, ignore_slot=99)
 
 
+def test_the_cup_zone_is_exempt_only_from_other_objects_voxels_behind_the_targets_observed_front(boxes, monkeypatch):
+    """A voxel of another object 5 mm behind box 0's face, inside its face's width, is no obstacle for the cup
+    touching the face (box 0 lies between, :func:`footprint.behind_front`); one straddling the box's side still is,
+    and with the exemption starting above the box nothing is exempt."""
+    from jaxrecon.perception import volumes
+
+    world = boxes
+    belief = first_belief(world)
+    real = volumes.plausible_in_workspace
+    extra = []
+
+    def with_extra(b, exact=True):
+        out = np.array(real(b, exact))
+        for ix, iy, iz in extra:
+            out[1, ix, iy, iz] = True
+        return out
+
+    monkeypatch.setattr(volumes, "plausible_in_workspace", with_extra)
+    checker = BeliefCollisionChecker(world.robot, world.shelf).update(belief, ignore_slot=0)
+    strict = BeliefCollisionChecker(world.robot, world.shelf, behind_above_m=1.0)
+    ok = lambda q: bool(checker.update(belief, ignore_slot=0).check(q[None]).free[0])  # noqa: E731
+    q_before = ik(world, [FRONT0_X - 0.08, 0.015, 0.046], accept=ok)
+    q_touch = ik(world, [FRONT0_X - 0.0005, 0.015, 0.046], q0=q_before)
+    assert ok(q_touch)
+    extra[:] = [(13, 41, 4)]  # x 0.13-0.14 (the face: 0.125), y 0.01-0.02 (the box: +-0.025), z 0.04-0.05
+    assert ok(q_touch)
+    assert not strict.update(belief, ignore_slot=0).check(q_touch[None]).free[0]
+    assert not checker.update(belief).check(q_touch[None]).free[0]  # not a target: the cup meets the box
+    extra[:] = [(13, 42, 4)]  # y 0.02-0.03: past the box's side at 0.025
+    assert not ok(q_touch)
+    with pytest.raises(ShapeError, match="cup_behind_held"):
+        checker.update(belief, cup_behind_held=True)
+
+
 def reconstruct(world: World, belief, i: int):
     """Turn object i in front of the camera (ground-truth teleports, as a robot would) and put it back."""
     T_start = world.truth.object_poses()[i]

@@ -140,3 +140,48 @@ def test_recentring_and_activation(first_view):
     )
     fresh = tsdf.activate(m, s, s, np.asarray(m.T_world_grid[s]))
     assert len(footprint.points(fresh, s)) == 0 and len(footprint.points(m, s)) > 0
+
+
+def test_front_x_is_the_hulls_front_on_each_line():
+    """Against the hull's edges (scipy's ConvexHull): random point sets, lines inside and outside the hull."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pts = rng.normal(size=(rng.integers(3, 33), 2)) * [0.03, 0.02]
+        hull = pts[ConvexHull(pts).vertices]
+        ys = np.linspace(pts[:, 1].min() - 0.01, pts[:, 1].max() + 0.01, 41)
+        got = footprint.front_x(pts, ys)
+        for y, g in zip(ys, got):
+            a, b = hull, np.roll(hull, -1, axis=0)
+            cross = (np.minimum(a[:, 1], b[:, 1]) <= y) & (y <= np.maximum(a[:, 1], b[:, 1])) & (a[:, 1] != b[:, 1])
+            if not cross.any():
+                assert g == np.inf
+                continue
+            t = (y - a[cross, 1]) / (b[cross, 1] - a[cross, 1])
+            assert g == pytest.approx((a[cross, 0] + t * (b[cross, 0] - a[cross, 0])).min(), abs=1e-12)
+    assert footprint.front_x(np.zeros((0, 2)), [0.0]) == np.inf
+    np.testing.assert_allclose(footprint.front_x([[0.1, 0.0], [0.2, 0.0]], [0.0, 1e-3]), [0.1, np.inf])
+
+
+def test_cubes_behind_the_observed_front_have_the_object_in_front_of_them(first_view):
+    """Every cube :func:`footprint.behind_front` marks (first view of 8-2-3, every seen object) has its object
+    on every line (y, z) through it, at or in front of the cube's low x face: the object lies between the cube
+    and the space in front of it. Cubes start 3 cm up and end below the object's seen top."""
+    _, belief, poses, objects = first_view
+    ws, m = belief.config.workspace, belief.models
+    v, o = ws.voxel_m, np.asarray(ws.origin_m)
+    marked = 0
+    for s in np.flatnonzero(np.asarray(m.label) >= 0):
+        behind = footprint.behind_front(m, int(s), ws, 0.03)
+        cubes = np.argwhere(behind)
+        marked += len(cubes)
+        for ix, iy, iz in cubes[np.random.default_rng(int(s)).choice(len(cubes), min(40, len(cubes)), replace=False)]:
+            lo = o + np.array([ix, iy, iz]) * v
+            assert lo[2] >= o[2] + 0.03 - 1e-9 and lo[2] + v <= footprint.seen_top_world(m, int(s)) + 1e-9
+            for y in (lo[1] + 1e-4, lo[1] + v / 2, lo[1] + v - 1e-4):
+                for z in (lo[2] + 1e-4, lo[2] + v - 1e-4):
+                    xs = np.arange(0.0, lo[0] + 1e-4, 2e-4)  # from the opening to the face
+                    line = np.stack([xs, np.full_like(xs, y), np.full_like(xs, z)], -1)
+                    assert points_inside(objects[s], poses[s], line, pad_m=1e-4).any(), (s, lo, y, z)
+    assert marked > 100

@@ -137,3 +137,55 @@ def points_world(models, slot: int) -> np.ndarray:
     """(M, 2) world xy of ``slot``'s kept points, for an upright grid (its z axis along world z)."""
     T = np.asarray(models.T_world_grid, np.float64)[slot]
     return points(models, slot) @ T[:2, :2].T + T[:2, 3]
+
+
+def front_x(xy, ys) -> np.ndarray:
+    """(N,) float64 the front (least x) of the convex hull of the points ``xy`` (M, 2) on each line y = ``ys``
+    (N,), metres; +inf where the hull does not reach that y. Exact: the hull's front on a line is where some
+    segment between two of the points crosses it (every such segment lies in the hull)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    ys = np.asarray(ys, np.float64).reshape(-1)
+    out = np.full(len(ys), np.inf)
+    if len(xy) == 0:
+        return out
+    p, q = xy[:, None, :], xy[None, :, :]  # every pair (M, M)
+    lo, hi = np.minimum(p[..., 1], q[..., 1]), np.maximum(p[..., 1], q[..., 1])
+    dy = q[..., 1] - p[..., 1]
+    for n, y in enumerate(ys):
+        on = (lo <= y) & (y <= hi)
+        if not on.any():
+            continue
+        t = np.where(dy != 0, (y - p[..., 1]) / np.where(dy != 0, dy, 1.0), 0.0)
+        x = p[..., 0] + t * (q[..., 0] - p[..., 0])
+        x = np.where(dy != 0, x, np.minimum(p[..., 0], q[..., 0]))
+        out[n] = x[on].min()
+    return out
+
+
+def behind_front(models, slot: int, grid, above_m: float) -> np.ndarray:
+    """(X, Y, Z) bool cubes of ``grid`` (the workspace) wholly behind ``slot``'s observed front: for every y of the
+    cube, the hull of its kept points (:func:`points_world`) reaches that y at an x at or before the cube's low x
+    face, and the cube lies between ``above_m`` over the grid's floor and the highest surface point seen
+    (:func:`seen_top_world`). All False for a grid that is not upright or with fewer than 3 points.
+
+    ASSUMPTION (the paper's): objects are upright prisms that do not stack. The object then fills its footprint
+    from the floor to at least its seen top, and its footprint holds the hull; so between any point of such a
+    cube and the space in front of the object's front lies the object itself. Nothing in front of the object
+    (the suction cup at its face) can reach the cube without passing through it, even if another object is there
+    (the object may be thinner than it looks). ``above_m``: while the object is lifted by up to that much, the
+    cubes above it are still behind it."""
+    X, Y, Z = grid.shape
+    out = np.zeros((X, Y, Z), bool)
+    T = np.asarray(models.T_world_grid, np.float64)[slot]
+    pts = points_world(models, slot)
+    if len(pts) < 3 or not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):
+        return out
+    v, o = grid.voxel_m, np.asarray(grid.origin_m, np.float64)
+    edges_y = o[1] + np.arange(Y + 1) * v
+    fx = front_x(pts, edges_y)
+    col_front = np.maximum(fx[:-1], fx[1:])  # (Y,) the front is convex in y: its largest on a cube is at an end
+    x_low = o[0] + np.arange(X) * v
+    z_low = o[2] + np.arange(Z) * v
+    rows = (z_low >= o[2] + above_m - 1e-9) & (z_low + v <= seen_top_world(models, slot) + 1e-9)
+    out[:] = (x_low[:, None] >= col_front[None, :])[:, :, None] & rows[None, None, :]
+    return out

@@ -32,9 +32,12 @@ Exemptions (all that is exempted, nothing else):
   against the other objects' conservative volumes and against never-observed-free voxels farther than
   ``touch_m`` (default 2 cm) from the target's conservative volume, but not against the target itself
   nor the unobserved voxels within ``touch_m`` of it (its surface voxels, which the cup must touch).
+  Nor is it checked against the other objects' voxels wholly behind the target's observed front above
+  ``behind_above_m`` (:func:`footprint.behind_front`, the paper's upright prisms: the target lies between).
   The rest of the robot (every other sample) is checked against everything, the target included.
-  With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check. Without
-  either slot nothing is exempt.
+  With ``held_slot`` set, the cup zone is exempt only from the held-object-vs-robot check, and with
+  ``cup_behind_held`` (a lift or pull along -x from the held object's belief pose) from the other objects' voxels
+  behind that pose's observed front. Without either slot nothing is exempt.
 * ``held_exempt`` (a workspace mask, only with ``held_slot``): belief obstacles inside it are not obstacles
   for the held object's voxels (the robot's capsules still meet them). The planner passes the held object's
   conservative volume at rest while lifting and extracting it (see :mod:`jaxrecon.planning.primitives`).
@@ -52,7 +55,7 @@ import mujoco
 import numpy as np
 
 from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
-from jaxrecon.perception import volumes
+from jaxrecon.perception import footprint, volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning import collision_np, distance
@@ -95,14 +98,6 @@ def _robot_model(robot: RobotInfo, shelf: ShelfGeometry) -> mujoco.MjModel:
     return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
 
 
-def _segment_distance(p, a, b):
-    """Distance from points p to segments a-b, each a list of 3 broadcastable coordinate arrays."""
-    ab = [bk - ak for ak, bk in zip(a, b)]
-    t = sum((pk - ak) * dk for pk, ak, dk in zip(p, a, ab)) / jnp.maximum(sum(dk * dk for dk in ab), 1e-12)
-    t = jnp.clip(t, 0.0, 1.0)
-    return jnp.sqrt(sum((pk - ak - t * dk) ** 2 for pk, ak, dk in zip(p, a, ab)))
-
-
 #: Per-kernel XLA options of the check kernels (never set globally); XLA's defaults measured fastest.
 COMPILER_OPTIONS = None
 
@@ -136,7 +131,7 @@ def _held_hits(full, boxes, pts_tcp, valid, T_tcp, gpos, gaxis, seg_z, seg_r, cl
     for g in range(seg_r.shape[0]):
         a = [(gpos[:, g, k] + gaxis[:, g, k] * seg_z[0, g])[:, None] for k in range(3)]
         b = [(gpos[:, g, k] + gaxis[:, g, k] * seg_z[1, g])[:, None] for k in range(3)]
-        hit = hit | (_segment_distance(p, a, b) < seg_r[g] + clear)
+        hit = hit | (distance.segment_distance(p, a, b) < seg_r[g] + clear)
     return jnp.any(valid[None] & hit, axis=1)
 
 
@@ -174,6 +169,8 @@ class BeliefCollisionChecker:
       margin_m: clearance every part must keep, metres (default 5 mm).
       cup_zone_m: length of the exempt cup zone back from the tcp along the tool, metres.
       touch_m: reach of the cup zone's exemption around the target slot's conservative volume, metres.
+      behind_above_m: the cup zone's exemption behind the target's front starts this high over the floor, metres
+        (at least the lift of a pick or a placement's lowering, during which the target may be that much higher).
       compiler_options: XLA options of the check kernels (None: XLA's defaults).
       floor_band_m: ASSUMPTION of :func:`volumes.floor_cleared` (0: none): never-observed-free voxels of the
         floor band under space seen free are not obstacles.
@@ -188,17 +185,22 @@ class BeliefCollisionChecker:
         margin_m: float = 0.005,
         cup_zone_m: float = 0.04,
         touch_m: float = 0.02,
+        behind_above_m: float = 0.03,
         compiler_options: dict | None = COMPILER_OPTIONS,
         floor_band_m: float = 0.0,
         field_cache: int = 8,
     ):
         if not floor_band_m >= 0:
             raise ValueError(f"floor_band_m: must be >= 0, got {floor_band_m}")
-        if not margin_m >= 0 or not cup_zone_m >= 0 or not touch_m >= 0:
-            raise ValueError(f"margin_m, cup_zone_m, touch_m: must be >= 0, got {margin_m}, {cup_zone_m}, {touch_m}")
+        if not min(margin_m, cup_zone_m, touch_m, behind_above_m) >= 0:
+            raise ValueError(
+                f"margin_m, cup_zone_m, touch_m, behind_above_m: must be >= 0, got {margin_m}, {cup_zone_m}, "
+                f"{touch_m}, {behind_above_m}"
+            )
         self.robot, self.shelf = robot, shelf
         self.floor_band_m = float(floor_band_m)
         self.margin_m, self.cup_zone_m, self.touch_m = float(margin_m), float(cup_zone_m), float(touch_m)
+        self.behind_above_m = float(behind_above_m)
         self.model = m = _robot_model(robot, shelf)
         m.geom_margin[:] = self.margin_m  # contacts are generated (and reported) up to margin_m apart
         self.data = mujoco.MjData(m)
@@ -289,6 +291,7 @@ class BeliefCollisionChecker:
         T_tcp_grid=None,
         held_exempt=None,
         held_ignore_boxes=(),
+        cup_behind_held: bool = False,
     ):
         """Rebuild the obstacle fields from a belief (once per belief). See the module docs.
 
@@ -301,6 +304,8 @@ class BeliefCollisionChecker:
             passes the held object's conservative volume at rest, for the lift and the extraction only.
           held_ignore_boxes: indices of shelf boxes (``ShelfGeometry.boxes``) not checked against the held object
             (only with ``held_slot``): the planner passes the boxes a lift or a pull along -x cannot approach.
+          cup_behind_held: the cup zone's exemption behind the held object's front (only with ``held_slot``; only
+            for configurations that lift it by at most ``behind_above_m`` or pull it along -x from its belief pose).
         """
         n = belief.config.n_max
         for name, s in (("ignore_slot", ignore_slot), ("held_slot", held_slot)):
@@ -308,6 +313,8 @@ class BeliefCollisionChecker:
                 raise ShapeError(f"{name}: {s} is not a slot (n_max = {n})")
         if (held_slot is None) != (T_tcp_grid is None):
             raise ShapeError("T_tcp_grid: required with held_slot, and only then")
+        if cup_behind_held and held_slot is None:
+            raise ShapeError("cup_behind_held: only with held_slot")
         ws = belief.config.workspace
         if held_exempt is not None:
             held_exempt = np.asarray(held_exempt)
@@ -365,10 +372,14 @@ class BeliefCollisionChecker:
             self._held_field = self.fields.build(up, fine, held_pad, self._held_cap_m)
         self._cap_m = cap
         self._zone_field, self._zone_mask = self._full, self._full_mask
-        if ignore_slot is not None:
-            near = np.asarray(self.fields.build(own_ws[int(ignore_slot)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
-            near = near <= self.touch_m
-            self._zone_mask = (net & ~near) | others
+        shield = ignore_slot if ignore_slot is not None else (held_slot if cup_behind_held else None)
+        if shield is not None:
+            behind = footprint.behind_front(belief.models, int(shield), ws, self.behind_above_m)
+            near = np.zeros_like(net)
+            if ignore_slot is not None:
+                near = np.asarray(self.fields.build(own_ws[int(shield)], ws, 0, self.touch_m + ws.voxel_m).dist_m)
+                near = near <= self.touch_m
+            self._zone_mask = (net & ~near) | (others & ~behind)
             self._zone_field = self.fields.build(self._zone_mask, ws, pad, cap)
         self._exact = (
             collision_np.ExactCubes(self._full_mask, ws.origin_m, ws.voxel_m),

@@ -244,7 +244,7 @@ class RobotSamples:
 
 def segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, M) distance from points ``p`` (N, 3) to segments ``a``-``b`` (M, 3 each), metres (the float64 twin
-    of ``collision._segment_distance``)."""
+    of ``distance.segment_distance``)."""
     ab = b - a
     d = p[:, None, :] - a[None]  # (N, M, 3)
     t = np.clip(np.sum(d * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12), 0.0, 1.0)

@@ -146,3 +146,11 @@ class FieldCache:
 
     def __len__(self) -> int:
         return len(self._cache)
+
+
+def segment_distance(p, a, b):
+    """Distance from points p to segments a-b, each a list of 3 broadcastable coordinate arrays (jnp)."""
+    ab = [bk - ak for ak, bk in zip(a, b)]
+    t = sum((pk - ak) * dk for pk, ak, dk in zip(p, a, ab)) / jnp.maximum(sum(dk * dk for dk in ab), 1e-12)
+    t = jnp.clip(t, 0.0, 1.0)
+    return jnp.sqrt(sum((pk - ak - t * dk) ** 2 for pk, ak, dk in zip(p, a, ab)))

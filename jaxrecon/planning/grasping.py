@@ -322,12 +322,14 @@ def _check_for_extraction(ctx: Planner, p: Pick) -> None:
 
     The belief obstacles leave out the held object's volume at its rest pose (where the pick found it and the
     put-back returns it), as they did when the pull started: the object itself stands there at the ends of
-    these lines, and while it is out in front of the camera it hides its own former place from view."""
+    these lines, and while it is out in front of the camera it hides its own former place from view. The cup zone
+    is exempt from other objects' voxels behind the held object's front at rest (``cup_behind_held``): on these
+    lines the object stays between them and the cup."""
     everything = np.ones(ctx.belief.config.workspace.shape, bool)
     T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
     ctx.checker.update(
         set_grid_pose(ctx.belief, p.slot, T_rest), held_slot=p.slot, T_tcp_grid=ctx.T_tcp_grid,
-        held_exempt=everything, held_ignore_boxes=p.ignore_boxes,
+        held_exempt=everything, held_ignore_boxes=p.ignore_boxes, cup_behind_held=True,
     )  # fmt: skip
 
 
