@@ -325,6 +325,30 @@ def test_check_compiles_once_per_batch_size(boxes, caplog):
     assert n_fresh >= 1 and len(compiles) == n_fresh, compiles
 
 
+def test_cup_behind_held_exempts_the_cup_from_voxels_behind_the_held_objects_front(boxes, monkeypatch):
+    """Holding box 0 at its rest pose: a voxel of another object 5 mm behind its face blocks the cup at the touch,
+    unless ``cup_behind_held`` (a lift or pull of the held object) names the held object's shelter."""
+    from jaxrecon.perception import volumes
+
+    world = boxes
+    belief, _, T_tcp_grid = grasp_front_box(world)
+    real = volumes.plausible_in_workspace
+
+    def with_extra(b, exact=True):
+        out = np.array(real(b, exact))
+        out[1, 13, 40, 4] = True  # x 0.13-0.14 (the face: 0.125), y 0-0.01, z 0.04-0.05
+        return out
+
+    monkeypatch.setattr(volumes, "plausible_in_workspace", with_extra)
+    checker = BeliefCollisionChecker(world.robot, world.shelf)
+    everything = np.ones(belief.config.workspace.shape, bool)
+    kw = dict(held_slot=0, T_tcp_grid=T_tcp_grid, held_exempt=everything, held_ignore_boxes=(0,))  # 0: the floor
+    r = checker.update(belief, **kw).check(world.q[None])
+    assert r.belief[0] and not r.held[0] and not r.shelf_or_self[0]
+    r = checker.update(belief, cup_behind_held=True, **kw).check(world.q[None])
+    assert r.free[0]
+
+
 def test_held_exemptions_remove_only_what_they_name(boxes):
     """``held_ignore_boxes`` drops the named shelf boxes from the held part only; ``held_exempt`` drops belief
     obstacles from the held part only: the shelf boxes and the robot stay checked."""
