@@ -356,9 +356,10 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         j, why = _movable_first(ctx, min(now, key=lambda s: front[s]), i, moved, cfg)
         if why:
             return _done(ctx, "failed", why, t0, **details)
-        goal, why = plan_placement(ctx, j, sweep | cone | cons_ws[i], cfg)
+        avoid = sweep | cone | cons_ws[i]
+        goal, why = plan_placement(ctx, j, avoid, cfg)
         if goal is None and room_moves < cfg.room_moves:
-            k, room_why = make_room(ctx, j, sweep | cone | cons_ws[i], moved, cfg)
+            k, room_why = make_room(ctx, j, avoid, moved, cfg)
             if k >= 0:  # another object moved out of j's way: plan j again on the next round
                 room_moves += 1
                 details.setdefault("room", []).append(k)
