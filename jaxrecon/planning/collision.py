@@ -192,7 +192,7 @@ class BeliefCollisionChecker:
     ):
         if not floor_band_m >= 0:
             raise ValueError(f"floor_band_m: must be >= 0, got {floor_band_m}")
-        if not min(margin_m, cup_zone_m, touch_m, behind_above_m) >= 0:
+        if not all(v >= 0 for v in (margin_m, cup_zone_m, touch_m, behind_above_m)):  # NaN fails too
             raise ValueError(
                 f"margin_m, cup_zone_m, touch_m, behind_above_m: must be >= 0, got {margin_m}, {cup_zone_m}, "
                 f"{touch_m}, {behind_above_m}"
