@@ -153,6 +153,29 @@ def test_input_validation_names_the_argument():
         P.footprints(models, 0, YAWS, masks=masks[:, :3])
 
 
+def test_placed_pose_turns_about_the_vertical_or_sets_down_upright_at_the_given_height():
+    """Without a rest height every point keeps its height (the turn is about world z); with one the pose is
+    upright, its heading is the grid x axis's plus the yaw, and its origin is at that height."""
+    a, t = math.radians(0.8), math.radians(30.0)
+    tilt = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    head = np.array([[math.cos(t), -math.sin(t), 0], [math.sin(t), math.cos(t), 0], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = tilt @ head, (0.1, -0.05, 0.0815)
+    pts = np.random.default_rng(0).uniform(-0.06, 0.06, (50, 3))
+
+    def world(T_):
+        return pts @ T_[:3, :3].T + T_[:3, 3]
+
+    turned = P.placed_pose(T, (0.2, 0.1, math.radians(45)))
+    np.testing.assert_allclose(world(turned)[:, 2], world(T)[:, 2], atol=1e-12)  # heights kept, tilt too
+    np.testing.assert_allclose(turned[:2, 3], (0.2, 0.1))
+    up = P.placed_pose(T, (0.2, 0.1, math.radians(45)), rest_z_m=0.08)
+    np.testing.assert_allclose(up[:3, 2], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(up[:3, 3], (0.2, 0.1, 0.08))
+    assert math.atan2(up[1, 0], up[0, 0]) == pytest.approx(math.atan2(T[1, 0], T[0, 0]) + math.radians(45))
+    np.testing.assert_allclose(up[:3, :3] @ up[:3, :3].T, np.eye(3), atol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def scene(paper):
     with World(paper.get("5-1-1"), paper.shelf, paper.camera) as world:

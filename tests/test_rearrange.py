@@ -4,6 +4,7 @@ collisions, after which the target has no blocker and is fully revealed."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -29,6 +30,20 @@ def scene(paper):
     ctx = Planner.create(world, seed=1, time_limit_s=3.0)
     yield world, ctx
     world.close()
+
+
+ONE_BOX = ObjectSpec("box", (0.06, 0.0, 0.061), 0.0, size=(0.05, 0.05, 0.12))  # alone on the shelf
+
+
+@contextlib.contextmanager
+def one_box(paper):
+    """(world, planner, slot) of :data:`ONE_BOX` alone on the shelf, marked reconstructed in the belief."""
+    instance = Instance(name="one-box", n_objects=1, level=1, objects=(ONE_BOX,))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        j = int(np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)[0])
+        ctx.belief = dataclasses.replace(ctx.belief, status=order.mark_reconstructed(ctx.belief.status, j))
+        yield world, ctx, j
 
 
 def codes(ctx) -> np.ndarray:
@@ -251,12 +266,7 @@ def test_a_refused_lowering_retracts_out_of_the_shelf_and_puts_the_object_back(p
     from jaxrecon.planning import grasping
     from jaxrecon.planning.rearrange import move_object, plan_placement
 
-    front = ObjectSpec("box", (0.06, 0.0, 0.061), 0.0, size=(0.05, 0.05, 0.12))
-    instance = Instance(name="one-box", n_objects=1, level=1, objects=(front,))
-    with World(instance, paper.shelf, paper.camera) as world:
-        ctx = Planner.create(world, seed=0)
-        j = int(np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)[0])
-        ctx.belief = dataclasses.replace(ctx.belief, status=order.mark_reconstructed(ctx.belief.status, j))
+    with one_box(paper) as (world, ctx, j):
         cfg = RearrangeConfig()
         goal, why = plan_placement(ctx, j, np.zeros(ctx.belief.config.workspace.shape, bool), cfg)
         assert goal is not None, why
@@ -273,7 +283,7 @@ def test_a_refused_lowering_retracts_out_of_the_shelf_and_puts_the_object_back(p
         assert len(calls) == 3  # the pick, the refused lowering, the put-back's lowering
         assert world.audit.collisions == []
         assert world.held is None and ctx.held_slot is None
-        assert np.allclose(world.truth.object_poses()[0][:3, 3], front.position, atol=2e-3)  # where it stood
+        assert np.allclose(world.truth.object_poses()[0][:3, 3], ONE_BOX.position, atol=2e-3)  # where it stood
 
 
 def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_that_clears_it(paper):
@@ -287,13 +297,8 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
     from jaxrecon.planning.reach import carry_heights
     from jaxrecon.planning.rearrange import move_object, plan_placement
 
-    front = ObjectSpec("box", (0.06, 0.0, 0.061), 0.0, size=(0.05, 0.05, 0.12))
-    instance = Instance(name="one-box", n_objects=1, level=1, objects=(front,))
-    with World(instance, paper.shelf, paper.camera) as world:
-        ctx = Planner.create(world, seed=0)
+    with one_box(paper) as (world, ctx, j):
         b = ctx.belief
-        j = int(np.flatnonzero(np.asarray(b.models.label) >= 0)[0])
-        ctx.belief = b = dataclasses.replace(b, status=order.mark_reconstructed(b.status, j))
         ws = b.config.workspace
         wall = np.zeros(ws.shape, bool)
         wall[:3, :, :6] = True  # rows 0-2 (x < 3 cm), every column, 0-6 cm high
@@ -388,3 +393,67 @@ def test_make_room_moves_another_object_out_of_the_way_of_a_blocker_with_no_plac
         goal, why = plan_placement(ctx, j, avoid, cfg)
         assert goal is not None, why
         assert 0.19 < goal.T_world_grid[1, 3] < 0.31
+
+
+def _box_bottom(spec: ObjectSpec, T_true: np.ndarray) -> float:
+    """The true box's lowest corner height, metres."""
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * np.asarray(spec.size)
+    return float((0.5 * corners @ T_true[2, :3] + T_true[2, 3]).min())
+
+
+def test_an_object_set_down_high_is_set_down_at_its_first_height_next_time(paper):
+    """Each set-down carries the IK's small error (up to 1 mm) into the object's belief pose, and turning that pose
+    about the vertical keeps it: over many moves such errors add up to a corner pressed into the floor. Here one
+    placement is made 1.5 mm high on purpose (the box floats that much when released); the next placement, turned
+    by a yaw, is planned upright at the height the box first stood at, and the box rests there again."""
+    from jaxrecon.planning.rearrange import move_object, plan_placement
+
+    with one_box(paper) as (world, ctx, j):
+        cfg = RearrangeConfig()
+        avoid = np.zeros(ctx.belief.config.workspace.shape, bool)
+        z0 = float(ctx.belief.models.T_world_grid[j, 2, 3])
+        bottom0 = _box_bottom(ONE_BOX, world.truth.object_poses()[0])
+        goal, why = plan_placement(ctx, j, avoid, cfg)
+        assert goal is not None, why
+        high = goal.T_world_grid.copy()
+        high[2, 3] += 0.0015
+        assert move_object(ctx, j, dataclasses.replace(goal, T_world_grid=high), cfg) == ""
+        assert _box_bottom(ONE_BOX, world.truth.object_poses()[0]) - bottom0 > 1e-3  # really set down high
+        assert float(ctx.belief.models.T_world_grid[j, 2, 3]) - z0 > 1e-3  # and the belief knows it
+        assert ctx.rest_z_m[j] == pytest.approx(z0)
+        goal2, why = plan_placement(ctx, j, avoid, cfg)
+        assert goal2 is not None, why
+        np.testing.assert_allclose(goal2.T_world_grid[2, :3], [0, 0, 1], atol=1e-9)  # planned upright
+        assert goal2.T_world_grid[2, 3] == pytest.approx(z0)  # at the first height
+        assert move_object(ctx, j, goal2, cfg) == ""
+        assert abs(_box_bottom(ONE_BOX, world.truth.object_poses()[0]) - bottom0) < 5e-4
+        assert world.audit.collisions == []
+
+
+def test_a_lowering_that_would_end_below_the_planned_rest_is_refused_and_the_robot_backs_out(paper):
+    """The executed set-down is compared with the planned rest before lowering: a goal whose grid pose is 2 mm
+    above where its tcp poses put the object (as an IK error of 2 mm would) is refused, the robot retracts out of
+    the shelf still holding the object, and the put-back sets it down where it stood, with zero ground-truth
+    collisions."""
+    from jaxrecon.planning.grasping import pick, place, place_poses, put_back, set_down_drop
+    from jaxrecon.planning.rearrange import plan_placement
+
+    with one_box(paper) as (world, ctx, j):
+        cfg = RearrangeConfig()
+        goal, why = plan_placement(ctx, j, np.zeros(ctx.belief.config.workspace.shape, bool), cfg)
+        assert goal is not None, why
+        T = goal.T_world_grid
+        raised = T.copy()
+        raised[2, 3] += 0.002
+        assert set_down_drop(ctx.belief, j, raised, T) == pytest.approx(0.002, abs=1e-9)
+        assert set_down_drop(ctx.belief, j, T, T) == pytest.approx(0.0, abs=1e-12)
+        p, why = pick(ctx, j, cfg)
+        assert p is not None, why
+        real = place_poses(ctx.belief, j, T, ctx.T_tcp_grid, cfg)
+        why = place(ctx, dataclasses.replace(real, T_world_grid=raised, q_end=goal.q_end), cfg)
+        assert "below the planned rest" in why and "retracted out of the shelf" in why, why
+        assert ctx.held_slot == j and world.held == 0
+        assert put_back(ctx, p, cfg) == ""
+        assert world.held is None
+        assert world.audit.collisions == []
+        assert np.allclose(world.truth.object_poses()[0][:3, 3], ONE_BOX.position, atol=2e-3)

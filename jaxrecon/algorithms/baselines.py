@@ -158,7 +158,7 @@ def _goal_at(ctx: Planner, j: int, xy_yaw, cfg: RearrangeConfig) -> PlaceGoal | 
         return None
     T_grid = np.asarray(b.models.T_world_grid, np.float64)[j]
     T_tcp_grid = np.linalg.inv(tcp_pose(face - [cfg.standoff_m, 0, 0])) @ T_grid
-    goal = place_poses(b, j, placement.placed_pose(T_grid, xy_yaw), T_tcp_grid, cfg)
+    goal = place_poses(b, j, ctx.placed_pose(j, xy_yaw), T_tcp_grid, cfg)
     q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
     return None if q_end is None else dataclasses.replace(goal, q_end=q_end)
 
@@ -322,8 +322,7 @@ def move_choices(
         for j in sorted({c[0] for c in choices}):
             idx = [k for k, c in enumerate(choices) if c[0] == j]
             others = np.concatenate([pts[s] for s in active if s != j] or [np.zeros((0, 3))])
-            T = np.asarray(b.models.T_world_grid, np.float64)[j]
-            new = [slot_points(b, j, vols[j], placement.placed_pose(T, choices[k][1])) for k in idx]
+            new = [slot_points(b, j, vols[j], ctx.placed_pose(j, choices[k][1])) for k in idx]
             gains[idx] = revealed_counts(target, others, pts[j], new, ctx.env.camera) * ws.voxel_volume_m3
     return choices, gains
 

@@ -13,6 +13,7 @@ family was chosen for (re-tracking them from the pre-grasp could end in another 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import numpy as np
 
@@ -46,6 +47,9 @@ class GraspConfig:
     assumed_max_depth_m: float | None = 0.16
     #: Random IK seeds tried for the family of a pick or a placement.
     family_seeds: int = 160
+    #: A set-down is refused when the executed rest (IK within 1 mm, 1 degree) would put the object's volume
+    #: lower than planned by more than this anywhere (:func:`set_down_drop`); the world counts 1 mm as contact.
+    max_drop_m: float = 5e-4
 
 
 @dataclasses.dataclass
@@ -270,6 +274,9 @@ def pick(
     # Holding i: the held volume rides the tcp. Its outside-the-shelf voxels (and, by the prior, those deeper
     # than assumed_max_depth_m behind its front) are known empty.
     ctx.belief = b_held
+    ctx.rest_z_m.setdefault(
+        i, float(np.asarray(b.models.T_world_grid, np.float64)[i, 2, 3])
+    )  # first pick: on the floor
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
     held_pts = slot_points(b_held, i, volumes.plausible_volumes(b_held)[i])
     ignore = receding_boxes(np.asarray(ctx.env.shelf.boxes), held_pts.min(0), held_pts.max(0), cfg.lift_m)
@@ -406,6 +413,21 @@ def _lower_and_release(ctx: Planner, i: int, cfg: GraspConfig, down: np.ndarray,
     return ""
 
 
+def set_down_drop(b: Belief, slot: int, T_planned, T_executed) -> float:
+    """How far below its planned pose ``T_planned`` (4, 4) the executed pose ``T_executed`` puts ``slot``'s object,
+    metres: the largest drop over the corners of the box around its plausible volume's voxels (grid frame), which
+    bounds the drop of every point of the object (the drop is affine in the point). 0 or less: nowhere lower."""
+    grid = b.models.grid
+    idx = np.argwhere(np.asarray(volumes.plausible_volumes(b)[slot]))
+    if len(idx) == 0:
+        return 0.0
+    lo = np.asarray(grid.origin_m) + idx.min(0) * grid.voxel_m
+    hi = np.asarray(grid.origin_m) + (idx.max(0) + 1) * grid.voxel_m
+    corners = np.array(list(itertools.product(*zip(lo, hi))))  # (8, 3)
+    dz = np.asarray(T_planned, np.float64)[2] - np.asarray(T_executed, np.float64)[2]  # (4,): z row difference
+    return float(np.max(corners @ dz[:3] + dz[3]))
+
+
 @dataclasses.dataclass(frozen=True)
 class PlaceGoal:
     """A placement's tcp poses (world frame) with the grasp of the pick, and the chosen end configuration.
@@ -534,6 +556,10 @@ def place(ctx: Planner, goal: PlaceGoal, cfg: GraspConfig) -> str:
     if down is None:
         return why + _retract(ctx, i, insert)
     T_rest_grid = kin.fk(down[-1:])[0] @ ctx.T_tcp_grid
+    drop = set_down_drop(saved, i, goal.T_world_grid, T_rest_grid)
+    if drop > cfg.max_drop_m:
+        ctx.belief = saved
+        return f"the lowering would end {drop * 1000:.1f} mm below the planned rest" + _retract(ctx, i, insert)
     why = _lower_and_release(ctx, i, cfg, down, T_rest_grid, f"place {i}")
     if why:
         if why.endswith("(object still held)"):  # refused before anything moved: the object is still lifted

@@ -13,7 +13,8 @@ Frames, units and index mapping
   the centre of its object grid). A placement ``(x, y, yaw)`` moves the object rigidly: the reference
   point goes to ``(x, y)``, the object turns by ``yaw`` radians about the world z axis through the
   reference point (relative to its current orientation; yaw 0 keeps it), and its height is unchanged:
-  ``T_new = [Rz(yaw) R, (x, y, t_z)]`` for ``T_world_grid = [R, t]`` (see :func:`placed_pose`).
+  ``T_new = [Rz(yaw) R, (x, y, t_z)]`` for ``T_world_grid = [R, t]``; or, given the height it first stood at,
+  it is set down upright at that height (see :func:`placed_pose`).
 * Kernels are ``(K, 2c+1, 2c+1)``; kernel cell (a, b) covers the floor square centred on the
   reference point plus ``((a - c), (b - c)) * voxel_m``.
 * :func:`free_placements` pads the map with blocked cells by c (outside the map = walls, or off the
@@ -298,12 +299,28 @@ def sample_placements(free, n: int, rng_key, yaws, workspace: VoxelGrid) -> np.n
     return placements_to_world(np.asarray(idx)[np.asarray(valid)], yaws, workspace)
 
 
-def placed_pose(T_world_grid, placement) -> np.ndarray:
-    """(4, 4) grid pose after a placement (x, y, yaw): ``[Rz(yaw) R, (x, y, t_z)]``."""
+def placed_pose(T_world_grid, placement, rest_z_m: float | None = None) -> np.ndarray:
+    """(4, 4) grid pose after a placement (x, y, yaw).
+
+    ``rest_z_m`` None: ``[Rz(yaw) R, (x, y, t_z)]`` (turned about the vertical; every point keeps its height).
+    ``rest_z_m`` given (the grid origin's height when the object stood upright on the floor, metres): upright,
+    ``[Rz(yaw + heading(R)), (x, y, rest_z_m)]``, where ``heading(R)`` is the yaw of the grid's x axis. An
+    object moved several times carries each set-down's small IK error (up to 1 degree, 1 mm) in its pose;
+    setting it down upright at its first height keeps that error from accumulating, so that its lowest point
+    stays on the floor (see ``grasping.place``, which checks the executed set-down against this pose).
+    """
     T = np.asarray(T_world_grid, dtype=np.float64)
     x, y, yaw = (float(v) for v in np.asarray(placement, dtype=np.float64).reshape(3))
-    c, s = math.cos(yaw), math.sin(yaw)
     out = T.copy()
-    out[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+    if rest_z_m is None:
+        out[:3, :3] = _rot_z(yaw) @ T[:3, :3]
+    else:
+        out[:3, :3] = _rot_z(yaw + math.atan2(T[1, 0], T[0, 0]))
+        out[2, 3] = float(rest_z_m)
     out[:2, 3] = (x, y)
     return out
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

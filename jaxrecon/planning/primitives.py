@@ -58,6 +58,7 @@ from jaxrecon.env import Environment
 from jaxrecon.perception import footprint, order, volumes
 from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
 from jaxrecon.perception.update import perceive
+from jaxrecon.planning import placement as placements
 from jaxrecon.planning.collision import BeliefCollisionChecker
 from jaxrecon.planning.kinematics import RobotKinematics
 from jaxrecon.planning.motion import MotionPlanner, to_motion
@@ -90,6 +91,9 @@ class Planner:
 
     Attributes:
       held_slot, T_tcp_grid: the held object's slot and its grid pose in the tcp frame (None when not holding).
+      rest_z_m: {slot: the height of its grid origin, metres, when it was first picked}: where it stood upright
+        on the floor (its grid starts upright), the height every placement of it sets it down at
+        (:meth:`placed_pose`).
       time_limit_s: planning time limit per motion-planning call.
       floor_band_m: ASSUMPTION (objects stand upright on the floor and are taller than this plus a voxel; the
         benchmark's are at least 9 cm): never-observed-free voxels of the floor band under space seen free
@@ -107,6 +111,7 @@ class Planner:
     key: jax.Array
     held_slot: int | None = None
     T_tcp_grid: np.ndarray | None = None
+    rest_z_m: dict = dataclasses.field(default_factory=dict)
     time_limit_s: float = 3.0
     floor_band_m: float = 0.01
     timings_s: dict = dataclasses.field(default_factory=lambda: {k: 0.0 for k in PHASES})
@@ -137,6 +142,13 @@ class Planner:
 
     def q(self) -> np.ndarray:
         return np.asarray(self.env.observe().q, np.float64)
+
+    def placed_pose(self, slot: int, placement) -> np.ndarray:
+        """(4, 4) ``slot``'s grid pose after the placement (x, y, yaw) (:func:`placement.placed_pose`): upright at
+        the height it first stood at, once it has been picked; turned about the vertical before (its grid is
+        still upright where it stands)."""
+        T = np.asarray(self.belief.models.T_world_grid, np.float64)[slot]
+        return placements.placed_pose(T, placement, self.rest_z_m.get(int(slot)))
 
     def sense(self) -> Belief:
         """Observe and fuse; while holding, the held grid's pose is ``T_world_tcp(q) @ T_tcp_grid``."""

@@ -277,7 +277,7 @@ def plan_placement(
         tried = f"; none carried {', '.join(f'{h:.2f}' for h in heights)} m high either" if heights else ""
         return None, f"no free placement of object {j} ({int(free.sum())} free cells{tried})"
     for x, y, yaw in drawn[: cfg.ik_tries]:
-        goal = place_poses(ctx.belief, j, placement.placed_pose(T_grid, (x, y, yaw)), T_tcp_grid, cfg, carry)
+        goal = place_poses(ctx.belief, j, ctx.placed_pose(j, (x, y, yaw)), T_tcp_grid, cfg, carry)
         q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
         if q_end is not None:
             return dataclasses.replace(goal, q_end=q_end), ""
