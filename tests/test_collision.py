@@ -76,6 +76,32 @@ def first_belief(world: World):
     return perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
 
 
+def add_object_cubes(monkeypatch, slot: int, cubes: list) -> None:
+    """Pretend ``slot``'s volume fills the workspace cubes ``cubes`` ((ix, iy, iz) each; the list may change
+    between updates) as well: its cover marks them and the exact stage's boxes fill them whole."""
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning import obstacle_boxes
+
+    real_cover, real_parts = volumes.plausible_in_workspace, obstacle_boxes.ObjectBoxes.parts
+
+    def cover(b, exact=True):
+        out = np.array(real_cover(b, exact))
+        for c in cubes:
+            out[(slot, *c)] = True
+        return out
+
+    def parts(self, models, masks, slots):
+        out = real_parts(self, models, masks, slots)
+        if cubes and slot in [int(s) for s in slots]:
+            ws, ijk = self.workspace, np.asarray(cubes)
+            lo = np.asarray(ws.origin_m) + ijk * ws.voxel_m
+            out = out + [(np.ravel_multi_index(ijk.T, ws.shape), lo, lo + ws.voxel_m)]
+        return out
+
+    monkeypatch.setattr(volumes, "plausible_in_workspace", cover)
+    monkeypatch.setattr(obstacle_boxes.ObjectBoxes, "parts", parts)
+
+
 def test_distance_field_matches_brute_force():
     rng = np.random.default_rng(0)
     grid = VoxelGrid((0.0, 0.0, 0.0), 0.01, (9, 11, 7))
@@ -177,20 +203,10 @@ def test_the_cup_zone_is_exempt_only_from_other_objects_voxels_behind_the_target
     """A voxel of another object 5 mm behind box 0's face, inside its face's width, is no obstacle for the cup
     touching the face (box 0 lies between, :func:`footprint.behind_front`); one straddling the box's side still is,
     and with the exemption starting above the box nothing is exempt."""
-    from jaxrecon.perception import volumes
-
     world = boxes
     belief = first_belief(world)
-    real = volumes.plausible_in_workspace
     extra = []
-
-    def with_extra(b, exact=True):
-        out = np.array(real(b, exact))
-        for ix, iy, iz in extra:
-            out[1, ix, iy, iz] = True
-        return out
-
-    monkeypatch.setattr(volumes, "plausible_in_workspace", with_extra)
+    add_object_cubes(monkeypatch, 1, extra)
     checker = BeliefCollisionChecker(world.robot, world.shelf).update(belief, ignore_slot=0)
     strict = BeliefCollisionChecker(world.robot, world.shelf, behind_above_m=1.0)
     ok = lambda q: bool(checker.update(belief, ignore_slot=0).check(q[None]).free[0])  # noqa: E731
@@ -328,18 +344,9 @@ def test_check_compiles_once_per_batch_size(boxes, caplog):
 def test_cup_behind_held_exempts_the_cup_from_voxels_behind_the_held_objects_front(boxes, monkeypatch):
     """Holding box 0 at its rest pose: a voxel of another object 5 mm behind its face blocks the cup at the touch,
     unless ``cup_behind_held`` (a lift or pull of the held object) names the held object's shelter."""
-    from jaxrecon.perception import volumes
-
     world = boxes
     belief, _, T_tcp_grid = grasp_front_box(world)
-    real = volumes.plausible_in_workspace
-
-    def with_extra(b, exact=True):
-        out = np.array(real(b, exact))
-        out[1, 13, 40, 4] = True  # x 0.13-0.14 (the face: 0.125), y 0-0.01, z 0.04-0.05
-        return out
-
-    monkeypatch.setattr(volumes, "plausible_in_workspace", with_extra)
+    add_object_cubes(monkeypatch, 1, [(13, 40, 4)])  # x 0.13-0.14 (the face: 0.125), y 0-0.01, z 0.04-0.05
     checker = BeliefCollisionChecker(world.robot, world.shelf)
     everything = np.ones(belief.config.workspace.shape, bool)
     kw = dict(held_slot=0, T_tcp_grid=T_tcp_grid, held_exempt=everything, held_ignore_boxes=(0,))  # 0: the floor

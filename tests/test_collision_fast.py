@@ -211,10 +211,35 @@ def test_exact_cubes_match_a_brute_force_distance():
     assert exact.any_closer(pts[want][:3], clear[want][:3]) and not exact.any_closer(pts[~want], clear[~want])
 
 
+class _Boxes:
+    """Brute-force closeness of points to a union of boxes (M, 3) lo-hi (empty boxes, lo above hi, dropped)."""
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        keep = np.all(lo <= hi, axis=1)
+        self.lo, self.hi = lo[keep], hi[keep]
+        self.reach = float(np.linalg.norm(self.hi - self.lo, axis=1).max() / 2) if keep.any() else 0.0
+        self.tree = cKDTree((self.lo + self.hi) / 2) if keep.any() else None
+
+    def hit(self, pts: np.ndarray, clear: np.ndarray) -> bool:
+        """Whether a point (N, 3) lies closer than its ``clear`` (N,) to a box."""
+        if self.tree is None:
+            return False
+        for p, c, near in zip(pts, clear, self.tree.query_ball_point(pts, clear + self.reach)):
+            if near:
+                gap = np.maximum(np.maximum(self.lo[near] - p, p - self.hi[near]), 0.0)
+                if np.any((gap**2).sum(-1) < c * c):
+                    return True
+        return False
+
+
 def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
-    """``check``'s belief part is exact: a configuration collides iff one of its capsule samples lies closer than
-    its clearance to an obstacle cube (brute force over the obstacle voxels), where the field bound alone would
-    also refuse configurations near the obstacles; the fast path still never calls free what check refuses."""
+    """``check``'s belief part is exact for its obstacles: a configuration collides iff one of its capsule samples
+    lies closer than its clearance to a never-observed-free cube or to an object cube's box (brute force). That is
+    never more than the whole cubes would refuse, and never less than the objects' own voxels (their bounding
+    boxes) and the unseen cubes ask. The field bound alone would refuse more; the fast path never calls free what
+    check refuses."""
     import mujoco
 
     rng = np.random.default_rng(6)
@@ -225,29 +250,47 @@ def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
         checker.update(belief)
         rep = checker.check(qs)
         ws = belief.config.workspace
-        lo = np.asarray(ws.origin_m) + np.argwhere(checker._full_mask) * ws.voxel_m
+        v = ws.voxel_m
+        lo = np.asarray(ws.origin_m) + np.argwhere(checker._full_mask) * v
+        cubes = _Boxes(lo, lo + v)
+        net = np.asarray(volumes.floor_cleared(belief.net_occluded, checker.floor_band_m, v))
+        unseen = np.asarray(ws.origin_m) + np.argwhere(net & checker._full_mask) * v
+        boxes = _Boxes(*(a[checker._full_mask] for a in (checker._exact[0]._box_lo, checker._exact[0]._box_hi)))
+        vols, T = volumes.plausible_volumes(belief), np.asarray(belief.models.T_world_grid, np.float64)
+        g = belief.models.grid
+        hv = g.voxel_m / 2
+        vox = np.concatenate(
+            [(np.asarray(g.origin_m) + (np.argwhere(vols[s]) + 0.5) * g.voxel_m) @ T[s, :3, :3].T + T[s, :3, 3]
+             for s in np.flatnonzero(np.asarray(belief.models.label) >= 0)]
+        )  # fmt: skip
+        assert np.allclose(T[:, :3, :3], np.eye(3))  # first view: every grid is aligned, its voxels their own boxes
+        own = _Boxes(np.vstack([unseen, vox - hv]), np.vstack([unseen + v, vox + hv]))
         m, d = checker.model, checker.data
-        want, bound_hit = [], []
+        by = {name: [] for name in ("cubes", "boxes", "voxels", "bound")}
         for q in qs:
             checker._pose(q)
             mujoco.mj_kinematics(m, d)
-            hit = bhit = False
             T_tcp = np.eye(4)
             T_tcp[:3, :3], T_tcp[:3, 3] = d.site_xmat[checker._tcp].reshape(3, 3), d.site_xpos[checker._tcp]
             gpos, gaxis = d.geom_xpos[checker._geoms], d.geom_xmat[checker._geoms][:, 2::3]
-            for k, (pts, clear) in enumerate(checker.sample_points(gpos, gaxis, T_tcp)):
-                near = np.all(np.abs(pts[:, None] - (lo[None] + ws.voxel_m / 2)) < 0.12, axis=-1)
-                gap = np.maximum(np.maximum(lo[None] - pts[:, None], pts[:, None] - (lo[None] + ws.voxel_m)), 0.0)
-                dist = np.where(near, np.sqrt((gap**2).sum(-1)), np.inf).min(1)
-                hit |= bool(np.any(dist < clear))
-                field = checker._full if k == 0 else checker._zone_field
-                bhit |= bool(np.any(np.asarray(distance.lower_bound(field, pts.astype(np.float32))) < clear))
-            want.append(hit)
-            bound_hit.append(bhit)
-        want, bound_hit = np.array(want), np.array(bound_hit)
+            samples = checker.sample_points(gpos, gaxis, T_tcp)
+            hit = {
+                "cubes": any(cubes.hit(p, c) for p, c in samples),
+                "boxes": any(boxes.hit(p, c) for p, c in samples),
+                "bound": any(
+                    np.any(np.asarray(distance.lower_bound(f, p.astype(np.float32))) < c)
+                    for f, (p, c) in zip((checker._full, checker._zone_field), samples)
+                ),
+            }
+            hit["voxels"] = any(own.hit(p, c) for p, c in samples)
+            for name in by:
+                by[name].append(hit[name])
+        want = {name: np.array(x) & ~rep.shelf_or_self for name, x in by.items()}
         part = rep.belief & ~rep.shelf_or_self
-        np.testing.assert_array_equal(part, want & ~rep.shelf_or_self)
-        assert want.sum() > 20 and (bound_hit & ~want).sum() >= 3  # exactness frees configurations near obstacles
+        np.testing.assert_array_equal(part, want["boxes"])
+        assert not np.any(want["voxels"] & ~part) and not np.any(part & ~want["cubes"])
+        assert want["boxes"].sum() > 10  # (that the boxes free samples near objects: test_obstacle_boxes)
+        assert (np.array(by["bound"]) & ~want["cubes"]).sum() >= 3  # exactness frees configurations near obstacles
         fast = np.array([checker.is_free_fast(q) for q in qs])
         assert not np.any(fast & ~rep.free)
 

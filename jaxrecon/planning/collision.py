@@ -14,7 +14,8 @@ A configuration is in collision if any of these holds (each part reported separa
   its axis at spacing ``s <= SAMPLE_SPACING_M``; a sample is in collision if its distance to the obstacle
   cubes is below ``radius + margin_m + s / 2``, so the whole capsule, not only its samples, keeps the margin.
   The kernel bounds that distance from below (:mod:`distance`); the configurations it finds colliding are
-  decided again by the exact distance of the samples it flags (float64, :class:`collision_np.ExactCubes`).
+  decided again by the exact distance of the samples it flags (float64, :class:`collision_np.ExactCubes`), an
+  object's cube by the box of its object voxels' part in it (:mod:`obstacle_boxes`).
   Space outside the workspace grid (outside the shelf interior) holds no belief obstacle; the shelf itself is
   the first part.
 * ``held``: with ``held_slot`` set, that object's conservative voxels (``volumes.conservative_in_shelf``,
@@ -58,7 +59,7 @@ from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
 from jaxrecon.perception import footprint, volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
-from jaxrecon.planning import collision_np, distance
+from jaxrecon.planning import collision_np, distance, obstacle_boxes
 from jaxrecon.planning.collision_np import FAST_SLACK_M  # noqa: F401 (re-exported)
 from jaxrecon.planning.cover import cylinder_cover
 
@@ -84,17 +85,9 @@ def _robot_model(robot: RobotInfo, shelf: ShelfGeometry) -> mujoco.MjModel:
     root = ET.fromstring(robot.mjcf)
     world = root.find("worldbody")
     for k, (lo, hi) in enumerate(np.asarray(shelf.boxes, np.float64)):
-        c, h = (lo + hi) / 2, (hi - lo) / 2
-        ET.SubElement(
-            world,
-            "geom",
-            name=SHELF_GEOM.format(k),
-            type="box",
-            pos=" ".join(f"{v:.9g}" for v in c),
-            size=" ".join(f"{v:.9g}" for v in h),
-            contype="1",
-            conaffinity="1",
-        )
+        pos, size = (" ".join(f"{v:.9g}" for v in a) for a in ((lo + hi) / 2, (hi - lo) / 2))
+        attrs = dict(name=SHELF_GEOM.format(k), type="box", pos=pos, size=size, contype="1", conaffinity="1")
+        ET.SubElement(world, "geom", attrs)
     return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
 
 
@@ -277,6 +270,7 @@ class BeliefCollisionChecker:
         self._full = self._zone_field = None
         self._np_fields_cache = None
         self.fields = distance.FieldCache(field_cache)
+        self._boxes = None  # obstacle_boxes.ObjectBoxes for the exact stage (made at the first update)
         self._belief_kernel, self._held_kernel = _kernels(compiler_options)
         self._held = None
         self._fast = None  # the numpy fast path (built on first use after each update)
@@ -337,6 +331,11 @@ class BeliefCollisionChecker:
         if held_slot is not None:
             net = net & ~own_ws[int(held_slot)]
         others = np.any(cons_ws & keep[:, None, None, None], axis=0)
+        if self._boxes is None or self._boxes.workspace != ws:
+            self._boxes = obstacle_boxes.ObjectBoxes(ws)
+        active = np.flatnonzero(np.asarray(belief.models.label) >= 0)
+        kept = [int(s) for s in active if keep[s]]  # the exact stage's objects: kept, and the target where it counts
+        with_target = kept + ([int(ignore_slot)] if ignore_slot is not None else [])
         pad = math.ceil(self._max_clear / ws.voxel_m) + 1
         cap = self._max_clear + 2 * math.sqrt(3) * ws.voxel_m
         target = cons_ws[int(ignore_slot)] if ignore_slot is not None else np.zeros_like(net)
@@ -357,7 +356,7 @@ class BeliefCollisionChecker:
         self._held_cap_m = None
         if held_slot is not None:  # at half the workspace voxel: the held check's distance bound is twice as tight
             held_obstacles = (net | others | target) & (True if held_exempt is None else ~held_exempt)
-            self._held_exact = collision_np.ExactCubes(held_obstacles, ws.origin_m, ws.voxel_m)
+            self._held_exact = self._boxes.exact(held_obstacles, net, belief.models, cons, with_target)
             fine = VoxelGrid(
                 ws.origin_m, ws.voxel_m / HELD_FIELD_REFINE, tuple(n * HELD_FIELD_REFINE for n in ws.shape)
             )
@@ -381,9 +380,12 @@ class BeliefCollisionChecker:
                 near = near <= self.touch_m
             self._zone_mask = (net & ~near) | (others & ~behind)
             self._zone_field = self.fields.build(self._zone_mask, ws, pad, cap)
+        zone_whole = net if self._zone_mask is self._full_mask else net & ~near
         self._exact = (
-            collision_np.ExactCubes(self._full_mask, ws.origin_m, ws.voxel_m),
-            collision_np.ExactCubes(self._zone_mask, ws.origin_m, ws.voxel_m),
+            self._boxes.exact(self._full_mask, net, belief.models, cons, with_target),
+            self._boxes.exact(
+                self._zone_mask, zone_whole, belief.models, cons, with_target if shield is None else kept
+            ),
         )
         self._held = None
         self._fast = None

@@ -115,15 +115,24 @@ class ExactCubes:
     Args:
       mask: (X, Y, Z) bool, the marked voxels of the grid (unpadded).
       origin: (3,) the grid's low corner, metres; ``voxel_m``: its voxel edge, metres.
+      boxes: optional ((X, Y, Z, 3) lows, highs), metres: a marked cube stands for the box ``[low, high]`` instead
+        of itself (``obstacle_boxes.cube_boxes``: the part of the cube its obstacles may fill; an empty box, low
+        above high, holds nothing). The field's cubes must contain the boxes for its bound to stay a lower one.
     """
 
-    def __init__(self, mask: np.ndarray, origin, voxel_m: float):
+    def __init__(self, mask: np.ndarray, origin, voxel_m: float, boxes=None):
         self.mask = np.asarray(mask, bool)
         if self.mask.ndim != 3:
             raise ShapeError(f"mask: expected an (X, Y, Z) bool array, got shape {self.mask.shape}")
         self.origin = np.asarray(origin, np.float64).reshape(3)
         self.voxel_m = float(voxel_m)
         self._hi = np.asarray(self.mask.shape) - 1
+        self._box_lo = self._box_hi = None
+        if boxes is not None:
+            lo, hi = (np.asarray(a, np.float64) for a in boxes)
+            if lo.shape != self.mask.shape + (3,) or hi.shape != lo.shape:
+                raise ShapeError(f"boxes: expected two {self.mask.shape + (3,)} arrays, got {lo.shape}, {hi.shape}")
+            self._box_lo, self._box_hi = lo, hi
 
     def closer(self, p: np.ndarray, clear: float) -> bool:
         """Whether a marked cube lies at a distance below ``clear`` (metres) from the point ``p`` (3,) metres."""
@@ -135,6 +144,11 @@ class ExactCubes:
         sub = self.mask[lo[0] : hi[0] + 1, lo[1] : hi[1] + 1, lo[2] : hi[2] + 1]
         if not sub.any():
             return False
+        if self._box_lo is not None:  # per-cube boxes: the gap to each marked cube's box, axis by axis
+            block = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1), slice(lo[2], hi[2] + 1))
+            b_lo, b_hi = self._box_lo[block][sub], self._box_hi[block][sub]
+            gap = np.maximum(np.maximum(b_lo - p, p - b_hi), 0.0)
+            return bool(np.any(np.sum(gap * gap, axis=1) < clear * clear))
         g2 = []
         for a in range(3):  # per-axis gap from p to each cube, squared (the distance to a box is separable)
             c = self.origin[a] + (np.arange(lo[a], hi[a] + 1) + 0.5) * v
