@@ -274,9 +274,8 @@ def pick(
     # Holding i: the held volume rides the tcp. Its outside-the-shelf voxels (and, by the prior, those deeper
     # than assumed_max_depth_m behind its front) are known empty.
     ctx.belief = b_held
-    ctx.rest_z_m.setdefault(
-        i, float(np.asarray(b.models.T_world_grid, np.float64)[i, 2, 3])
-    )  # first pick: on the floor
+    T_stood = np.asarray(b.models.T_world_grid, np.float64)[i]  # at its first pick: upright on the floor
+    ctx.rest_z_m.setdefault(i, float(T_stood[2, 3]))
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
     held_pts = slot_points(b_held, i, volumes.plausible_volumes(b_held)[i])
     ignore = receding_boxes(np.asarray(ctx.env.shelf.boxes), held_pts.min(0), held_pts.max(0), cfg.lift_m)
