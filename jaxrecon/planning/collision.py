@@ -380,13 +380,11 @@ class BeliefCollisionChecker:
                 near = near <= self.touch_m
             self._zone_mask = (net & ~near) | (others & ~behind)
             self._zone_field = self.fields.build(self._zone_mask, ws, pad, cap)
-        zone_whole = net if self._zone_mask is self._full_mask else net & ~near
-        self._exact = (
-            self._boxes.exact(self._full_mask, net, belief.models, cons, with_target),
-            self._boxes.exact(
-                self._zone_mask, zone_whole, belief.models, cons, with_target if shield is None else kept
-            ),
-        )
+        full_exact = self._boxes.exact(self._full_mask, net, belief.models, cons, with_target)
+        if self._zone_mask is self._full_mask:  # no shield: the cup zone's obstacles are the full ones
+            self._exact = (full_exact, full_exact)
+        else:
+            self._exact = (full_exact, self._boxes.exact(self._zone_mask, net & ~near, belief.models, cons, kept))
         self._held = None
         self._fast = None
         self._np_fields_cache = None
