@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -52,14 +53,17 @@ def test_the_jax_cache_keeps_compiled_programs_across_processes(tmp_path):
     assert build_parser().parse_args(["demo", "--jax-cache", "d"]).jax_cache == "d"
     cache = tmp_path / "jax-cache"
 
-    def entries() -> set:
-        return {p.name for p in cache.rglob("*") if p.is_file()}
+    def entries() -> dict:
+        return {p.name: p.stat().st_mtime_ns for p in cache.rglob("*") if p.is_file()}
 
-    def compile_once() -> set:
+    def compile_once() -> dict:
+        # Every program is kept (no minimum compile time): which small programs pass a timed threshold depends on load.
+        env = {**os.environ, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
         command = [sys.executable, "-c", CACHE_PROGRAM, str(cache)]
-        r = subprocess.run(command, capture_output=True, text=True, timeout=120)
+        r = subprocess.run(command, capture_output=True, text=True, timeout=120, env=env)
         assert r.returncode == 0, r.stderr
         return entries()
 
     first = compile_once()
-    assert first and compile_once() == first  # written by the first process, found (not written again) by the second
+    assert any(name.startswith("jit__lambda") for name in first)
+    assert compile_once() == first  # written by the first process, found (not written again) by the second
