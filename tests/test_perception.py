@@ -535,3 +535,21 @@ def test_plausible_volumes_with_shared_evidence_equal_the_per_slot_computation(p
             volumes.behind_observed(belief, int(s), evidence), volumes.behind_observed(belief, int(s))
         )
     np.testing.assert_array_equal(volumes._claimed(belief.models, evidence), volumes._claimed(belief.models))
+
+
+def test_column_fronts_match_a_loop_oracle():
+    """``column_front_index``: per (y, z) row, the first x with evidence in rows y - 1 .. y + 1 at any height, the
+    same at every z, X where there is none, and no evidence carried across the grid's y edges."""
+    rng = np.random.default_rng(3)
+    X, Y, Z = 9, 7, 5
+    for density in (0.0, 0.02, 0.1, 0.5):
+        ev = rng.random((X, Y, Z)) < density
+        ev[:, 0] = False
+        ev[2, -1, 3] = True  # in the last row only: row 0 must not see it (a wrap-around would carry it there)
+        expected = np.full((Y, Z), X)
+        for y in range(Y):
+            for x in range(X):
+                if any(ev[x, yy].any() for yy in (y - 1, y, y + 1) if 0 <= yy < Y):
+                    expected[y, :] = x
+                    break
+        np.testing.assert_array_equal(volumes.column_front_index(ev), expected)

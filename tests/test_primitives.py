@@ -142,6 +142,56 @@ def test_the_extraction_check_meets_a_neighbours_observed_surface(scene):
     assert extraction_hits(with_block(-0.5, 1.0), 0, 0.02, ctx.floor_band_m)[0] == [k]
 
 
+def test_a_row_the_view_saw_late_is_pulled_from_its_columns_front(scene):
+    """Object 0's surface evidence erased from the first three voxels of its front in a band of layers, one row of
+    which keeps evidence one voxel further back (a view at a grazing angle sees a flank late, at some heights),
+    and a slot on object 0's grid with observed voxels in that row between the column's front and the row's first
+    evidence, at the height the lift carries the row to. Under upright prisms that space is object 0's own, so
+    the pull does not meet the block (per-row fronts would); the same block two voxels nearer the opening, in
+    front of the column's front, is met."""
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning.primitives import extraction_hits, with_grasp_cuts
+
+    _, ctx = scene
+    b = with_grasp_cuts(ctx.belief, 0, 0.16)
+    m = b.models
+    g = m.grid
+    v = g.voxel_m
+    ev = np.asarray(volumes.surface_evidence(m))[0]
+    o = np.asarray(g.origin_m) + np.asarray(m.T_world_grid[0])[:3, 3]
+    z0 = int((0.046 - o[2]) // v)
+    lift_voxels = int(np.ceil(0.02 / v))  # the lifted row z0 overlaps layer z0 + 3 (a lift of 3.3 voxels)
+    ys = np.flatnonzero(ev[:, :, z0].any(axis=0))
+    y0 = int(ys[len(ys) // 2])
+    xc = int(volumes.observed_front_index(b, 0)[y0, z0])
+    assert xc < g.shape[0] - 4 and ev[xc : xc + 3, y0, z0].any()
+    tsdf, w = np.array(m.tsdf), np.array(m.weight)
+    band = (slice(xc, xc + 3), slice(y0 - 1, y0 + 2), slice(z0 - 1, z0 + lift_voxels + 2))
+    w[0][band] = 0.0  # never observed there
+    tsdf[0][band] = 1.0
+    tsdf[0][xc + 4, y0, z0], w[0][xc + 4, y0, z0] = 0.5, 1.0  # the row's first evidence, further back
+    k = int(np.flatnonzero(np.asarray(m.label) < 0)[0])
+
+    def with_block(x: int):
+        t, wk = tsdf.copy(), w.copy()
+        t[k], wk[k] = 1.0, 1.0
+        t[k][x, y0, z0 + lift_voxels - 1], wk[k][x, y0, z0 + lift_voxels - 1] = -0.5, 1.0
+        models = dataclasses.replace(
+            m, tsdf=jnp.asarray(t), weight=jnp.asarray(wk), label=m.label.at[k].set(k),
+            T_world_grid=m.T_world_grid.at[k].set(m.T_world_grid[0]),
+        )  # fmt: skip
+        return dataclasses.replace(b, models=models)
+
+    late = with_block(xc + 1)
+    front = volumes.observed_front_index(late, 0)
+    assert front[y0, z0] == xc and np.all(front[y0] == xc)  # the row takes its column's front
+    assert np.argmax(np.asarray(volumes.surface_evidence(late.models))[0][:, y0, z0]) == xc + 4
+    vols = volumes.plausible_volumes(late)
+    assert vols[k].any() and vols[0][xc + 3 :, y0, z0].any()
+    assert k not in extraction_hits(late, 0, 0.02, ctx.floor_band_m)[0]
+    assert k in extraction_hits(with_block(xc - 1), 0, 0.02, ctx.floor_band_m)[0]
+
+
 @pytest.mark.parametrize("phase", ["attach", "sensing"])
 def test_a_failure_after_the_attach_puts_the_object_back(scene, phase):
     """An injected failure right after the attach, or after the first sensing move: the object is put back where

@@ -296,12 +296,29 @@ def _front_index(evidence: np.ndarray, slack: int) -> np.ndarray:
 
 def observed_front_index(belief: Belief, slot: int) -> np.ndarray | None:
     """(Y, Z) int grid x index of each row's observed front (X: none), or None when the slot's grid is not
-    axis-aligned with the world: the first voxel of surface evidence (:func:`surface_evidence`, rows grown by
-    one in y and z). Behind its low face, a point of the row that is object has object all the way to it."""
+    axis-aligned with the world: the first voxel of surface evidence (:func:`surface_evidence`) in the row's
+    column (the rows of its y at every height, grown by one row in y). Behind its low face, a point of the row
+    that is object has object all the way to it.
+
+    ASSUMPTION (the paper's, as :mod:`convexity`): objects are upright prisms or cylinders, so the object's
+    front at a given y is the same at every height, and evidence seen at one height bounds the front of every
+    row of that column. One view shows a flank at a grazing angle only at some heights (a pixel there covers
+    about a voxel), and a row left without a front would count the object's own space in front of itself."""
     T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     if not np.allclose(T[:3, :3], np.eye(3), atol=1e-6):
         return None
-    return _front_index(np.asarray(surface_evidence(belief.models))[slot], slack=0)
+    return column_front_index(np.asarray(surface_evidence(belief.models))[slot])
+
+
+def column_front_index(evidence: np.ndarray) -> np.ndarray:
+    """(Y, Z) int: per grid row (y, z), the first x index at which ``evidence`` (X, Y, Z bool) holds in rows
+    y - 1, y, y + 1 at any height (no wrap-around at the grid's edges); X where none does. Equal for every z."""
+    cols = evidence.any(axis=2)  # (X, Y)
+    grown = cols.copy()
+    grown[:, 1:] |= cols[:, :-1]
+    grown[:, :-1] |= cols[:, 1:]
+    first = np.where(grown.any(axis=0), np.argmax(grown, axis=0), evidence.shape[0])  # (Y,)
+    return np.repeat(first[:, None], evidence.shape[2], axis=1)
 
 
 #: How many recent results :func:`plausible_volumes` and :func:`plausible_in_workspace` keep each (an

@@ -338,16 +338,17 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     by ``lift_m`` and pulling it straight out along -x.
 
     The object's plausible volume (:func:`volumes.plausible_volumes`; pass the belief with the grasp-time cuts of
-    :func:`mark_outside_empty`) is lifted by ``lift_m`` (each point up its own column: objects do not stack)
-    and swept as grid-voxel cubes in steps of half a voxel along -x until it has left the shelf (x < 0). Under
-    the paper's extraction condition a point of the object and its row's observed front bound a segment of
-    object, so a cube still wholly behind its row's front (:func:`volumes.observed_front_index`) is the lifted
-    object's own space. Every other swept cube (in front of the lifted object) must not meet another object's
-    plausible volume (looked up at the cube's 8 corners, a hair inside: two axis-aligned cubes of one size
-    overlap iff a corner of one lies in the other; other grids are the same size) nor a never-observed-free
-    workspace voxel outside the object's own rest volume (looked up at the cube's 8 corners; the floor band
-    cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an assumption). Along these two
-    lines the held checker relies on this check for the held volume against belief obstacles (module docs).
+    :func:`mark_outside_empty`) is lifted by ``lift_m`` (each point up its own column: objects do not stack) and
+    swept as grid-voxel cubes in steps of half a voxel along -x until it has left the shelf (x < 0). Under the
+    paper's extraction condition a point of the object and its row's observed front bound a segment of object, so a
+    cube still wholly behind its row's front (:func:`volumes.observed_front_index`: the first surface evidence in
+    the row's column, the paper's objects being upright prisms) is the lifted object's own space. Every other swept
+    cube (in front of the lifted object) must not meet another object's plausible volume (looked up at the cube's 8
+    corners, a hair inside: two axis-aligned cubes of one size overlap iff a corner of one lies in the other; other
+    grids are the same size) nor a never-observed-free workspace voxel outside the object's own rest volume (looked
+    up at the cube's 8 corners; the floor band cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an
+    assumption). Along these two lines the held checker relies on this check for the held volume against belief
+    obstacles (module docs).
     """
     vols = volumes.plausible_volumes(belief)
     if not vols[slot].any():
