@@ -227,6 +227,22 @@ def test_the_tool_corridor_is_the_voxels_near_the_tools_lines():
     assert not got[face[0] + TOOL_BEHIND_M + 0.005 <= grid.centres_np()[..., 0]].any()  # nothing farther behind
 
 
+def mark_all_but_the_hidden_one_reconstructed(ctx, n: int) -> tuple[list[int], int]:
+    """(the ``n`` known slots, the one partly seen slot k): every known slot but k marked reconstructed without
+    sensing (their first-view volumes)."""
+    c = codes(ctx)
+    known = [int(s) for s in np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)]
+    assert len(known) == n
+    partial = [s for s in known if c[s] == order.PARTIAL]
+    assert len(partial) == 1, c
+    status = ctx.belief.status
+    for s in known:
+        if s != partial[0]:
+            status = order.mark_reconstructed(status, s)
+    ctx.belief = dataclasses.replace(ctx.belief, status=status)
+    return known, partial[0]
+
+
 def test_reveal_moves_the_reconstructed_objects_in_front_of_a_partly_seen_one(paper):
     """Two boxes (marked reconstructed without sensing: their first-view volumes) hide most of a third one behind
     the gap between them. ``reveal`` moves the ones in front of it out of its view, with zero ground-truth
@@ -239,23 +255,46 @@ def test_reveal_moves_the_reconstructed_objects_in_front_of_a_partly_seen_one(pa
     instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(left, right, behind))
     with World(instance, paper.shelf, paper.camera) as world:
         ctx = Planner.create(world, seed=0)
-        c = codes(ctx)
-        labels = np.asarray(ctx.belief.models.label)
-        known = [int(s) for s in np.flatnonzero(labels >= 0)]
-        assert len(known) == 3
-        k = [s for s in known if c[s] == order.PARTIAL]
-        assert len(k) == 1, c
-        k = k[0]
-        status = ctx.belief.status
-        for s in known:
-            if s != k:
-                status = order.mark_reconstructed(status, s)
-        ctx.belief = dataclasses.replace(ctx.belief, status=status)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 3)
         assert reveal(ctx, known[0] if known[0] != k else known[1]).status == "refused"  # not partly revealed
         r = reveal(ctx, k)
         assert world.audit.collisions == []
         assert r.status == "ok", r.reason
         assert r.details["moved"], r.details
+        assert codes(ctx)[k] == order.REVEALED
+
+
+def test_reveal_makes_room_when_an_object_in_front_has_no_placement(paper, monkeypatch):
+    """The jointly hidden box again, with a fourth reconstructed box off to the side, and the first placement
+    planned for an object in front of it failing (as in a crowded shelf): ``reveal`` moves another reconstructed
+    object out of that object's way (``make_room``; not one in front, which stands in the view), then moves the
+    objects in front, with zero ground-truth collisions, and the hidden box is revealed."""
+    from jaxrecon.planning import rearrange as rearrange_module
+
+    left = ObjectSpec("box", (0.06, -0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+    right = ObjectSpec("box", (0.06, 0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+    behind = ObjectSpec("box", (0.2, 0.0, 0.046), 0.0, size=(0.06, 0.06, 0.09))
+    side = ObjectSpec("box", (0.08, 0.27, 0.046), 0.0, size=(0.05, 0.05, 0.09))
+    instance = Instance(name="jointly-hidden-room", n_objects=4, level=2, objects=(left, right, behind, side))
+    real_plan = rearrange_module.plan_placement
+    calls = []
+
+    def first_fails(ctx, j, avoid, cfg, *args, **kwargs):
+        calls.append(j)
+        if len(calls) == 1:
+            return None, f"no free placement of object {j} (the test's)"
+        return real_plan(ctx, j, avoid, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(rearrange_module, "plan_placement", first_fails)
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 4)
+        r = rearrange_module.reveal(ctx, k)
+        assert world.audit.collisions == []
+        assert r.status == "ok", r.reason
+        fronts = r.details["fronts"]
+        assert len(r.details["room"]) == 1 and r.details["room"][0] not in fronts + [k], r.details
+        assert set(r.details["moved"]) == set(fronts) | set(r.details["room"])
         assert codes(ctx)[k] == order.REVEALED
 
 

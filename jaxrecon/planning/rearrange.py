@@ -371,10 +371,14 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         if why:
             return _done(ctx, "failed", f"moving blocker {j}: {why}", t0, still_held=ctx.held_slot is not None,
                          **details)  # fmt: skip
-        x, y = goal.T_world_grid[:2, 3]
-        yaw = math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0])
-        moved[j] = (float(x), float(y), float(yaw))
+        moved[j] = _xy_yaw(goal.T_world_grid)
     return _done(ctx, "failed", f"blockers of object {i} remain after {bound} moves", t0, **details)
+
+
+def _xy_yaw(T_world_grid) -> tuple[float, float, float]:
+    """(x, y, yaw about z) of a placement's grid pose (4, 4), metres and radians: what ``details["moved"]`` keeps."""
+    T = np.asarray(T_world_grid, np.float64)
+    return float(T[0, 3]), float(T[1, 3]), float(math.atan2(T[1, 0], T[0, 0]))
 
 
 def _without(belief: Belief, k: int) -> Belief:
@@ -440,8 +444,7 @@ def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: Rearran
         why = move_object(ctx, k, goal, cfg)
         if why:
             return -1, f"moving object {k} to make room for object {j}: {why}"
-        x, y = goal.T_world_grid[:2, 3]
-        moved[k] = (float(x), float(y), math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0]))
+        moved[k] = _xy_yaw(goal.T_world_grid)
         return k, ""
     return -1, f"no room made for object {j}: " + "; ".join(whys)
 
@@ -473,11 +476,14 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
     latest frame) out of its way: each to a placement outside the lines of sight to ``k``'s conservative volume
     (its vision cone, :func:`vision_cone`) and that volume, front-most first (a blocker's own blockers first, as
     in :func:`rearrange`). With ``k`` jointly hidden by several objects that were each put back where they stood,
-    no ``reconstruct`` can reveal it; moving them can (the paper's vis_rearrange).
+    no ``reconstruct`` can reveal it; moving them can (the paper's vis_rearrange). When an object has no free
+    placement, another reconstructed object may first be moved out of its way (:func:`make_room`, at most
+    ``cfg.room_moves`` such moves), as in :func:`rearrange`.
 
     "refused" when ``k`` is not a partly revealed known object or no reconstructed object is in front of it
     (nothing moved); "ok" when every such object was moved; "failed" with the reason otherwise. ``details``:
-    ``fronts`` and ``moved`` (slot -> (x, y, yaw))."""
+    ``fronts``, ``moved`` (slot -> (x, y, yaw), the room moves too) and ``room`` (the objects moved to make room,
+    in order)."""
     t0 = time.perf_counter()
     _reset(ctx)
     k = int(k)
@@ -492,10 +498,11 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
     if not fronts:
         return _done(ctx, "refused", f"no reconstructed object is in front of object {k}", t0)
     moved: dict = {}
-    for _ in range(2 * len(fronts) + 1):  # each round moves one object, never one twice
+    room: list = []
+    for _ in range(2 * len(fronts) + 1 + cfg.room_moves):  # each round moves one object, never one twice
         todo = [j for j in fronts if j not in moved]
         if not todo:
-            return _done(ctx, "ok", "", t0, fronts=fronts, moved=moved)
+            return _done(ctx, "ok", "", t0, fronts=fronts, moved=moved, room=room)
         with ctx.timed("pose_generation"):
             cons_ws = workspace_cons(ctx.belief)
             ws = ctx.belief.config.workspace
@@ -503,14 +510,21 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in todo}
         j, why = _movable_first(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
         if why:
-            return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved)
-        goal, why = plan_placement(ctx, j, cone | cons_ws[k], cfg)
+            return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved, room=room)
+        avoid = cone | cons_ws[k]
+        goal, why = plan_placement(ctx, j, avoid, cfg)
+        if goal is None and len(room) < cfg.room_moves:
+            m, room_why = make_room(ctx, j, avoid, moved, cfg)
+            if m >= 0:  # another object moved out of j's way: plan j again on the next round
+                room.append(m)
+                continue
+            why = f"{why}; {room_why}"
         if goal is None:
-            return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved)
+            return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved, room=room)
         why = move_object(ctx, j, goal, cfg)
         if why:
-            return _done(ctx, "failed", f"moving object {j}: {why}", t0, fronts=fronts, moved=moved,
+            return _done(ctx, "failed", f"moving object {j}: {why}", t0, fronts=fronts, moved=moved, room=room,
                          still_held=ctx.held_slot is not None)  # fmt: skip
-        x, y = goal.T_world_grid[:2, 3]
-        moved[j] = (float(x), float(y), math.atan2(goal.T_world_grid[1, 0], goal.T_world_grid[0, 0]))
-    return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, moved=moved)
+        moved[j] = _xy_yaw(goal.T_world_grid)
+    return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, moved=moved,
+                 room=room)  # fmt: skip
