@@ -309,7 +309,7 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
 
     "refused" when ``i`` is not a known object or a blocker is not reconstructed (nothing moved); "ok" when no
     blocker is left; "failed" with the reason otherwise. ``details``: ``blockers`` (at the start), ``moved``
-    (slot -> (x, y, yaw) placement) and the region's sizes.
+    (slot -> (x, y, yaw) placement), ``room`` (the objects moved to make room, in order) and the region's sizes.
     """
     t0 = time.perf_counter()
     _reset(ctx)
@@ -340,9 +340,9 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
     if unrec:
         return _done(ctx, "refused", f"blockers {unrec} of object {i} are not reconstructed", t0, **details)
     moved: dict = {}
-    details["moved"] = moved
+    room: list = []
+    details["moved"], details["room"] = moved, room
     bound = 2 * len(hit) + 1 + cfg.room_moves
-    room_moves = 0
     for _ in range(bound):  # each round moves one object, never one twice: bounded by the objects in the shelf
         with ctx.timed("pose_generation"):
             sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera, i)
@@ -356,15 +356,9 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         j, why = _movable_first(ctx, min(now, key=lambda s: front[s]), i, moved, cfg)
         if why:
             return _done(ctx, "failed", why, t0, **details)
-        avoid = sweep | cone | cons_ws[i]
-        goal, why = plan_placement(ctx, j, avoid, cfg)
-        if goal is None and room_moves < cfg.room_moves:
-            k, room_why = make_room(ctx, j, avoid, moved, cfg)
-            if k >= 0:  # another object moved out of j's way: plan j again on the next round
-                room_moves += 1
-                details.setdefault("room", []).append(k)
-                continue
-            why = f"{why}; {room_why}"
+        goal, why = _placement_or_room(ctx, j, sweep | cone | cons_ws[i], moved, room, cfg)
+        if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
+            continue
         if goal is None:
             return _done(ctx, "failed", why, t0, **details)
         why = move_object(ctx, j, goal, cfg)
@@ -373,6 +367,21 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
                          **details)  # fmt: skip
         moved[j] = _xy_yaw(goal.T_world_grid)
     return _done(ctx, "failed", f"blockers of object {i} remain after {bound} moves", t0, **details)
+
+
+def _placement_or_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, room: list, cfg: RearrangeConfig):
+    """(goal, "") a placement of ``j`` outside ``avoid`` (:func:`plan_placement`); else, while ``room`` (the
+    objects moved to make room so far, appended to) is shorter than ``cfg.room_moves``, (None, "") after
+    :func:`make_room` moved another object out of ``j``'s way (plan ``j`` again on the new belief); else (None,
+    why not)."""
+    goal, why = plan_placement(ctx, j, avoid, cfg)
+    if goal is None and len(room) < cfg.room_moves:
+        k, room_why = make_room(ctx, j, avoid, moved, cfg)
+        if k >= 0:
+            room.append(k)
+            return None, ""
+        why = f"{why}; {room_why}"
+    return goal, why
 
 
 def _xy_yaw(T_world_grid) -> tuple[float, float, float]:
@@ -511,14 +520,9 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
         j, why = _movable_first(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
         if why:
             return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved, room=room)
-        avoid = cone | cons_ws[k]
-        goal, why = plan_placement(ctx, j, avoid, cfg)
-        if goal is None and len(room) < cfg.room_moves:
-            m, room_why = make_room(ctx, j, avoid, moved, cfg)
-            if m >= 0:  # another object moved out of j's way: plan j again on the next round
-                room.append(m)
-                continue
-            why = f"{why}; {room_why}"
+        goal, why = _placement_or_room(ctx, j, cone | cons_ws[k], moved, room, cfg)
+        if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
+            continue
         if goal is None:
             return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved, room=room)
         why = move_object(ctx, j, goal, cfg)
