@@ -508,10 +508,11 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
         return _done(ctx, "refused", f"no reconstructed object is in front of object {k}", t0)
     moved: dict = {}
     room: list = []
+    info = dict(fronts=fronts, moved=moved, room=room)  # the details of every outcome below
     for _ in range(2 * len(fronts) + 1 + cfg.room_moves):  # each round moves one object, never one twice
         todo = [j for j in fronts if j not in moved]
         if not todo:
-            return _done(ctx, "ok", "", t0, fronts=fronts, moved=moved, room=room)
+            return _done(ctx, "ok", "", t0, **info)
         with ctx.timed("pose_generation"):
             cons_ws = workspace_cons(ctx.belief)
             ws = ctx.belief.config.workspace
@@ -519,16 +520,14 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in todo}
         j, why = _movable_first(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
         if why:
-            return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved, room=room)
+            return _done(ctx, "failed", why, t0, **info)
         goal, why = _placement_or_room(ctx, j, cone | cons_ws[k], moved, room, cfg)
         if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
             continue
         if goal is None:
-            return _done(ctx, "failed", why, t0, fronts=fronts, moved=moved, room=room)
+            return _done(ctx, "failed", why, t0, **info)
         why = move_object(ctx, j, goal, cfg)
         if why:
-            return _done(ctx, "failed", f"moving object {j}: {why}", t0, fronts=fronts, moved=moved, room=room,
-                         still_held=ctx.held_slot is not None)  # fmt: skip
+            return _done(ctx, "failed", f"moving object {j}: {why}", t0, still_held=ctx.held_slot is not None, **info)
         moved[j] = _xy_yaw(goal.T_world_grid)
-    return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, moved=moved,
-                 room=room)  # fmt: skip
+    return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, **info)
