@@ -270,7 +270,7 @@ def test_reconstruct_reveals_what_its_object_hid(paper):
 def test_a_picks_family_has_its_lift_accepted_by_the_approach_filter(scene):
     """With ``lift_too`` (as the pick asks), the family's filter sees the lift's configurations too: a filter that
     refuses every configuration with the tcp lifted leaves no family, though the same filter passes one without."""
-    from jaxrecon.planning import grasping
+    from jaxrecon.planning import families, grasping
     from jaxrecon.planning.primitives import grasp_point, tcp_pose
 
     world, ctx = scene
@@ -288,12 +288,12 @@ def test_a_picks_family_has_its_lift_accepted_by_the_approach_filter(scene):
         return ctx.kin.fk(qs)[:, 2, 3] < T_touch[2, 3] + 0.005  # refuses the tcp lifted by more than 5 mm
 
     ctx.checker.update(ctx.belief)
-    chain = grasping.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=low_only)
+    chain = families.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=low_only)
     assert chain is not None
     assert np.all(ctx.kin.fk(chain.lift)[-1, 2, 3] > T_touch[2, 3] + 0.015)  # its lift rises: never filtered
-    assert grasping.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=low_only, lift_too=True) is None
+    assert families.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=low_only, lift_too=True) is None
     everything = lambda qs: np.ones(len(qs), bool)  # noqa: E731
-    chain = grasping.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=everything, lift_too=True)
+    chain = families.family_chain(ctx, T_lift, T_out, T_touch, T_pre, 160, end_walk_free=everything, lift_too=True)
     assert chain is not None
 
 

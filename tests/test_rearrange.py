@@ -312,9 +312,9 @@ def test_a_refused_lowering_retracts_out_of_the_shelf_and_puts_the_object_back(p
         calls = []
         check = grasping.lift_sweep_problem
 
-        def refuse_once_when_placing(belief, slot, lift_m):
+        def refuse_once_when_placing(belief, slot, lift_m, slide_m=0.0):
             calls.append(slot)
-            return "refused for the test" if len(calls) == 2 else check(belief, slot, lift_m)  # 1: the pick's
+            return "refused for the test" if len(calls) == 2 else check(belief, slot, lift_m, slide_m)  # 1: the pick's
 
         monkeypatch.setattr(grasping, "lift_sweep_problem", refuse_once_when_placing)
         why = move_object(ctx, j, goal, cfg)

@@ -6,6 +6,7 @@ over the lifted columns."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax.numpy as jnp
 import numpy as np
@@ -200,3 +201,49 @@ def test_a_silhouette_column_is_checked_from_the_objects_top_not_from_its_own_lo
     assert lift_sweep_problem(with_surface_at(low + 2), 0, 0.02) == ""
     over = with_surface_at(top_layer + 2)
     assert f"meet objects [{k}]" in lift_sweep_problem(over, 0, 0.02)
+
+
+def _with_unseen(b, pts_world: np.ndarray):
+    """``b`` with the workspace voxels holding the world points (N, 3) never observed free."""
+    ws = b.config.workspace
+    idx = np.floor((pts_world - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
+    assert np.all((idx >= 0) & (idx < np.asarray(ws.shape)))
+    net = np.array(b.net_occluded)
+    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return dataclasses.replace(b, net_occluded=jnp.asarray(net))
+
+
+def _lifted_band(b, x_m: float, lift_m: float = 0.02) -> np.ndarray:
+    """(N, 3) world points at x ``x_m`` across object 0's observed columns' y, over its plausible top up to the
+    lift (the lift check's cubes there: their faces are at the grid's voxel faces)."""
+    m, g = b.models, b.models.grid
+    T = np.asarray(m.T_world_grid, np.float64)[0]
+    opt = np.asarray(volumes.optimistic(m))[0]
+    held = np.asarray(volumes.plausible_volumes(b))[0] | opt
+    iy = np.flatnonzero(opt.any(axis=(0, 2)))
+    y = T[1, 3] + g.origin_m[1] + (np.arange(iy.min(), iy.max() + 1) + 0.5) * g.voxel_m
+    k_top = int(np.flatnonzero(held.any(axis=(0, 1))).max())
+    z = T[2, 3] + g.origin_m[2] + (k_top + 1 + np.arange(math.ceil(lift_m / g.voxel_m))) * g.voxel_m + g.voxel_m / 2
+    return np.array([(x_m, yy, zz) for yy in y for zz in z])
+
+
+def test_a_slide_moves_the_lift_check_off_the_unseen_strip_over_the_back_edge(belief):
+    """Unseen space just inside the back face of object 0's last observed column, over its top: the lift where it
+    stands is refused; after a 12 mm slide along -x (its cubes 12 mm forward, the 1 cm workspace voxel behind
+    them) it is not. Unseen space over the top just in front of the object instead: the lift where it stands is
+    safe, and the slide is refused (it moves the check forward, not back). A negative slide is an error."""
+    m, g = belief.models, belief.models.grid
+    T = np.asarray(m.T_world_grid, np.float64)[0]
+    opt = np.asarray(volumes.optimistic(m))[0]
+    ix = np.flatnonzero(opt.any(axis=(1, 2)))
+    back_face = T[0, 3] + g.origin_m[0] + (ix.max() + 1) * g.voxel_m
+    front_face = T[0, 3] + g.origin_m[0] + ix.min() * g.voxel_m
+    assert belief.config.workspace.voxel_m < 0.012
+    behind = _with_unseen(belief, _lifted_band(belief, back_face - 5e-4))
+    assert "never-observed-free" in lift_sweep_problem(behind, 0, 0.02)
+    assert lift_sweep_problem(behind, 0, 0.02, slide_m=0.012) == ""
+    ahead = _with_unseen(belief, _lifted_band(belief, front_face - 0.006))
+    assert lift_sweep_problem(ahead, 0, 0.02) == ""
+    assert "never-observed-free" in lift_sweep_problem(ahead, 0, 0.02, slide_m=0.012)
+    with pytest.raises(ValueError, match="slide_m"):
+        lift_sweep_problem(belief, 0, 0.02, slide_m=-0.01)

@@ -4,9 +4,9 @@ the shelf (:func:`pick`); put it back where it stood (:func:`put_back`) or set i
 safety rules these follow).
 
 Every executed motion is planned by ``MotionPlanner.plan`` or ``MotionPlanner.cartesian_path`` (dense, re-checked),
-or is a line of the pick's IK family (:func:`family_chain`: the kinematic walks of :func:`walk`, the same tracking
-as ``cartesian_path``) densified and re-checked (``Planner.checked``), always with the checker configured for what
-is held. Executing the family's own lines keeps the approach, the lift and the pull on the configurations the
+or is a line of the pick's IK family (:func:`jaxrecon.planning.families.family_chain`: kinematic walks, the same
+tracking as ``cartesian_path``) densified and re-checked (``Planner.checked``), always with the checker configured
+for what is held. Executing the family's own lines keeps the approach, the lift and the pull on the configurations the
 family was chosen for (re-tracking them from the pre-grasp could end in another posture at the touch).
 """
 
@@ -21,6 +21,7 @@ from jaxrecon.env import SuctionEvent
 from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.update import grasp_offset
+from jaxrecon.planning.families import family, family_chain, walk
 from jaxrecon.planning.primitives import (
     Planner,
     extraction_problem,
@@ -41,6 +42,9 @@ class GraspConfig:
     pregrasp_m: float = 0.05  # tcp this far in front of the face before the straight approach
     standoff_m: float = 0.0015  # tcp this far in front of the observed face at the attach
     lift_m: float = 0.02
+    #: When the lift at rest is refused (:func:`stacking.lift_sweep_problem`), the pick tries these slides along
+    #: -x at rest height before the lift, in order (the slide is the extraction's start at no lift); () disables.
+    slides_m: tuple[float, ...] = (0.012, 0.024)
     #: The held volume's voxel faces end this far in front of the shelf (x = 0) after extraction.
     out_margin_m: float = 0.015
     #: PRIOR on object size (see primitives' module docs); None disables it.
@@ -58,11 +62,13 @@ class Pick:
 
     Attributes:
       slot: the held slot.
-      approach: pre-grasp -> touch; lift: touch -> lifted; extract: lifted -> out of the shelf.
+      approach: pre-grasp -> touch; lift: touch -> lifted (touch -> slid -> lifted when ``slide_m`` > 0);
+        extract: lifted -> out of the shelf.
       executed: the segments executed so far after the attach, in order (``[touch]``, then lift, extract).
       q_out: the configuration after the extraction (None until it is executed).
       ignore_boxes: shelf boxes the lift and the pull cannot approach (:func:`receding_boxes`), not checked against
         the held object on those lines.
+      slide_m: how far the object slid along -x at rest height before its lift, metres (0: lifted where it stood).
     """
 
     slot: int
@@ -72,6 +78,7 @@ class Pick:
     executed: list = dataclasses.field(default_factory=list)
     q_out: np.ndarray | None = None
     ignore_boxes: tuple = ()
+    slide_m: float = 0.0
 
     @property
     def q_touch(self) -> np.ndarray:
@@ -86,124 +93,6 @@ def cons_in_shelf(b: Belief, i: int) -> np.ndarray:
     return np.asarray(volumes.conservative_in_shelf(b))[i]
 
 
-def walk(ctx: Planner, qs: np.ndarray, T0: np.ndarray, T1: np.ndarray, step_m: float = 0.005):
-    """Kinematics only (no collision check): straight tcp lines T0 -> T1 (fixed rotation, waypoints at most
-    ``step_m`` apart) tracked from each of the (B, 7) start configurations ``qs`` in one batch, as
-    ``cartesian_path`` does (5 degree jump limit). Returns (B, K, 7) waypoints (NaN after a break) and (B,)
-    whether each line is complete. Used only to choose IK families; every executed line is planned and checked
-    by ``cartesian_path``."""
-    qs = np.asarray(qs, np.float64).reshape(-1, ctx.kin.dof)
-    n = max(1, int(np.ceil(np.linalg.norm(np.asarray(T1)[:3, 3] - np.asarray(T0)[:3, 3]) / step_m)))
-    if len(qs) == 0:
-        return np.zeros((0, n, ctx.kin.dof)), np.zeros(0, bool)
-    with ctx.timed("ik"):
-        r = ctx.kin.lines.track(qs, T0, T1, n, keep_orientation=True)
-    return r.q, np.asarray(r.complete)
-
-
-#: :func:`family` tries this fraction of its seeds first and the rest only if none of those gives a family.
-FIRST_SEEDS_FRACTION = 0.25
-
-
-@dataclasses.dataclass(frozen=True)
-class Chain:
-    """A :func:`family`'s straight chain end -> touch -> lift -> out as joint paths (each (K, 7), tcp steps of at
-    most 5 mm, first to last configuration included): ``approach`` end -> touch, ``lift`` touch -> lift,
-    ``extract`` lift -> out. Kinematics only: a caller executes them after a dense re-check
-    (:meth:`Planner.checked`) with the checker configured for the line."""
-
-    approach: np.ndarray
-    lift: np.ndarray
-    extract: np.ndarray
-
-    @property
-    def q_end(self) -> np.ndarray:
-        return self.approach[0]
-
-
-def family(
-    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int = 160, end_walk_free=None, T_via=None
-) -> np.ndarray | None:
-    """The end configuration of :func:`family_chain` (None if there is none)."""
-    chain = family_chain(ctx, T_lift, T_out, T_touch, T_end, n_seeds, end_walk_free, T_via=T_via)
-    return None if chain is None else chain.q_end
-
-
-def family_chain(
-    ctx: Planner,
-    T_lift,
-    T_out,
-    T_touch,
-    T_end,
-    n_seeds: int = 160,
-    end_walk_free=None,
-    lift_too: bool = False,
-    T_via=None,
-) -> Chain | None:
-    """A chain end -> touch -> lift -> out whose end configuration at ``T_end`` is free under the checker as
-    configured, which is kinematically continuous and whose lift -> out walk keeps the robot clear of the shelf
-    and itself (``shelf_or_self``; a filter only, the executed line is checked in full): solve the lifted pose
-    from random seeds, keep the solutions whose walk reaches ``T_out``, walk them to ``T_touch`` and on to
-    ``T_end`` (all walks batched); the end nearest to home wins. For a pick ``T_end`` is the pre-grasp; for a
-    placement, the retreat's end. ``end_walk_free`` ((M, 7) configurations -> (M,) bool), when given, must
-    also accept every configuration of the touch -> end walk, the touch included (a filter: the executed line
-    is checked again); with ``lift_too`` also every configuration of the touch -> lift walk (a pick: the lift
-    is checked under the approach's checker).
-
-    ``n_seeds`` random IK seeds in all, in two batches: :data:`FIRST_SEEDS_FRACTION` of them, then (only if
-    that batch gave no family) the rest. ``T_via``: the lift -> out line goes through this pose (two straight
-    lines, lift -> via -> out: a placement carried higher than its lift, :func:`place_poses`)."""
-    first = max(1, int(round(FIRST_SEEDS_FRACTION * n_seeds)))
-    for n in (first, n_seeds - first):
-        if n > 0:
-            chain = _family_batch(ctx, T_lift, T_out, T_touch, T_end, n, end_walk_free, lift_too, T_via)
-            if chain is not None:
-                return chain
-    return None
-
-
-def _family_batch(
-    ctx: Planner, T_lift, T_out, T_touch, T_end, n_seeds: int, end_walk_free, lift_too: bool = False, T_via=None
-) -> Chain | None:
-    """:func:`family_chain` from one batch of ``n_seeds`` random seeds."""
-    kin = ctx.kin
-    seeds = ctx.rng.uniform(kin.q_low, kin.q_high, (n_seeds, kin.dof))
-    with ctx.timed("ik"):
-        ik = kin.ik(np.repeat(T_lift[None], n_seeds, 0), q_seed=seeds, restarts=0, max_iterations=200)
-    q_lift = ik.q[ik.ok]
-    out, ok = walk(ctx, q_lift, T_lift, T_out if T_via is None else T_via)
-    q_lift, out = q_lift[ok], out[ok]
-    if T_via is not None:  # on from the via pose to the out pose
-        rest, ok = walk(ctx, out[:, -1], T_via, T_out)
-        q_lift, out = q_lift[ok], np.concatenate([out, rest], axis=1)[ok]
-    touch, ok = walk(ctx, q_lift, T_lift, T_touch)
-    q_lift, out, touch = q_lift[ok], out[ok], touch[ok]
-    end, ok = walk(ctx, touch[:, -1], T_touch, T_end)
-    q_lift, out, touch, walks = q_lift[ok], out[ok], touch[ok], end[ok]
-    cands = walks[:, -1]
-    if len(cands) == 0:
-        return None
-    with ctx.timed("motion_planning"):
-        free = np.asarray(ctx.checker.check(cands).free)
-        if free.any():
-            walked = ctx.checker.check(out[free].reshape(-1, kin.dof)).shelf_or_self.reshape(int(free.sum()), -1)
-            free[np.flatnonzero(free)[walked.any(axis=1)]] = False
-        if end_walk_free is not None and free.any():
-            idx = np.flatnonzero(free)
-            with_touch = np.concatenate([touch[idx, -1:], walks[idx]], axis=1)
-            if lift_too:  # the lift's walk (lift -> touch) and the lifted configuration
-                with_touch = np.concatenate([with_touch, touch[idx], q_lift[idx, None]], axis=1)
-            good = np.asarray(end_walk_free(with_touch.reshape(-1, kin.dof))).reshape(len(idx), -1).all(axis=1)
-            free[idx[~good]] = False
-    if not free.any():
-        return None
-    idx = np.flatnonzero(free)
-    k = idx[np.argmin(np.linalg.norm(cands[idx] - ctx.env.robot.q_home, axis=1))]
-    approach = np.vstack([walks[k][::-1], touch[k, -1:]])  # end -> touch
-    lift = np.vstack([touch[k][::-1], q_lift[k : k + 1]])  # touch -> lift (the walk ran lift -> touch)
-    return Chain(approach=approach, lift=lift, extract=np.vstack([q_lift[k : k + 1], out[k]]))
-
-
 def out_distance(b: Belief, i: int, out_margin_m: float, T_world_grid=None) -> float:
     """How far (metres, along -x) the held volume of ``i`` (at ``T_world_grid``, default its belief pose) must
     travel for its voxel faces to end ``out_margin_m`` in front of the shelf (x = 0)."""
@@ -215,6 +104,11 @@ def pick(
     ctx: Planner, i: int, cfg: GraspConfig, fail_after_attach: bool = False, sweep_checked: bool = False
 ) -> tuple[Pick | None, str]:
     """Grasp ``i`` on its observed front face, lift it by ``lift_m`` and pull it straight out along -x.
+
+    When the lift where ``i`` stands is refused (:func:`stacking.lift_sweep_problem`), the first of
+    ``cfg.slides_m`` whose slide passes the extraction check at no lift and whose lift after that slide passes
+    the lift check is used: ``i`` is slid straight along -x at rest height, then lifted and pulled. (The lift
+    then sweeps the space over the object's own front part instead of the unseen strip over its back edge.)
 
     The caller has checked that ``i`` may be touched. On success the robot holds ``i`` out of the shelf
     (``ctx.held_slot``, ``ctx.T_tcp_grid`` set; the belief carries the known-empty cuts of the held volume)
@@ -231,21 +125,28 @@ def pick(
         return None, f"object {i} has no observed surface"
     T_touch = tcp_pose(face - [cfg.standoff_m, 0, 0])
     T_pre = tcp_pose(face - [cfg.pregrasp_m, 0, 0])
-    T_lift = T_touch.copy()
-    T_lift[2, 3] += cfg.lift_m
     # The held volume as it will be after the attach (with the prior), lifted: how far the extraction goes.
     b_held = mark_outside_empty(b, i, face[0], cfg.assumed_max_depth_m)
-    T_out = T_lift.copy()
-    T_out[0, 3] -= out_distance(b_held, i, cfg.out_margin_m)
     why = "" if sweep_checked else extraction_problem(b_held, i, cfg.lift_m, ctx.floor_band_m)
     if why:
         return None, why
+    slide_m, why = lift_slide(ctx, b_held, i, cfg)
+    if why:
+        return None, f"lift: {why}"
+    T_slid = T_touch.copy()
+    T_slid[0, 3] -= slide_m
+    T_lift = T_slid.copy()
+    T_lift[2, 3] += cfg.lift_m
+    T_out = T_touch.copy()
+    T_out[2, 3] += cfg.lift_m
+    T_out[0, 3] -= out_distance(b_held, i, cfg.out_margin_m)
 
     approach_free = touch_filter(ctx, b, i, b)  # the approach's checker: the target exempt for the cup zone only
     ctx.checker.update(b)
     chain = family_chain(
-        ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free, lift_too=True
-    )
+        ctx, T_lift, T_out, T_touch, T_pre, cfg.family_seeds, end_walk_free=approach_free, lift_too=True,
+        T_touch_via=T_slid if slide_m > 0 else None,
+    )  # fmt: skip
     if chain is None:
         return None, f"no free pre-grasp of object {i} from which the extraction is reachable"
     path, why = ctx.plan(chain.q_end, "to pre-grasp")
@@ -263,9 +164,6 @@ def pick(
     lift, why = ctx.checked(chain.lift, "lift")
     if lift is None:
         return None, why
-    why = lift_sweep_problem(b_held, i, cfg.lift_m)  # the held volume, as the attach will carry it
-    if why:
-        return None, f"lift: {why}"
     why = ctx.execute(approach, f"approach {i}", events=[event(len(approach) - 1, "attach", i)])
     if why:
         back = approach[::-1][np.argmin(np.max(np.abs(approach[::-1] - ctx.q()), axis=1)) :]
@@ -279,7 +177,7 @@ def pick(
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
     held_pts = slot_points(b_held, i, volumes.plausible_volumes(b_held)[i])
     ignore = receding_boxes(np.asarray(ctx.env.shelf.boxes), held_pts.min(0), held_pts.max(0), cfg.lift_m)
-    p = Pick(i, approach, lift, executed=[approach[-1:]], ignore_boxes=ignore)
+    p = Pick(i, approach, lift, executed=[approach[-1:]], ignore_boxes=ignore, slide_m=slide_m)
 
     def fail(reason: str) -> tuple[None, str]:
         return None, f"{reason}; {recovery_note(put_back(ctx, p, cfg))}"
@@ -287,8 +185,9 @@ def pick(
     if fail_after_attach:
         return fail("injected failure after the attach")
     _check_for_extraction(ctx, p)
-    if not ctx.checker.check(lift[-1:]).free[0]:
-        return fail("the held object is not free at the lifted pose")
+    # A vertical lift only nears the shelf boxes it does not ignore, so its end bounds it; a slide is checked whole.
+    if not ctx.recheck(lift if slide_m > 0 else lift[-1:]):
+        return fail("the held object is not free at the lifted pose" + (" or on the slide" if slide_m > 0 else ""))
     p.executed = [lift]
     why = ctx.execute(lift, f"lift {i}")
     if why:
@@ -303,6 +202,23 @@ def pick(
         return fail(why)
     p.q_out = extract[-1]
     return p, ""
+
+
+def lift_slide(ctx: Planner, b_held: Belief, i: int, cfg: GraspConfig) -> tuple[float, str]:
+    """(slide, "") with the slide along -x before the lift of ``i`` (metres; 0 when the lift where it stands is
+    safe), or (0, why not) naming the lift's problem where it stands. ``b_held``: the belief as the attach will
+    carry it. A slide must pass ``primitives.extraction_problem`` at no lift (its sweep, and on to the opening) and
+    the lift after it :func:`stacking.lift_sweep_problem` with ``slide_m``; ``cfg.slides_m`` are tried in order."""
+    with ctx.timed("motion_planning"):
+        why = lift_sweep_problem(b_held, i, cfg.lift_m)
+        if not why or not cfg.slides_m:
+            return 0.0, why
+        if extraction_problem(b_held, i, 0.0, ctx.floor_band_m):
+            return 0.0, why
+        for s in cfg.slides_m:
+            if not lift_sweep_problem(b_held, i, cfg.lift_m, slide_m=s):
+                return float(s), ""
+    return 0.0, why
 
 
 def receding_boxes(boxes: np.ndarray, lo: np.ndarray, hi: np.ndarray, lift_m: float) -> tuple[int, ...]:
@@ -370,7 +286,7 @@ def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
     if np.max(np.abs(down[0] - ctx.q())) > 1e-6:
         return "not on the lift line (object still held)"
     T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
-    why = _lower_and_release(ctx, i, cfg, down, T_rest, f"place back {i}")
+    why = _lower_and_release(ctx, i, cfg, down, T_rest, f"place back {i}", slide_m=p.slide_m)
     if why:
         return why
     retreat = p.approach[::-1]
@@ -396,13 +312,16 @@ def _plan_and_go(ctx: Planner, q_goal: np.ndarray, plan_label: str, label: str) 
     return why if path is None else ctx.execute(path, label)
 
 
-def _lower_and_release(ctx: Planner, i: int, cfg: GraspConfig, down: np.ndarray, T_rest, label: str) -> str:
+def _lower_and_release(
+    ctx: Planner, i: int, cfg: GraspConfig, down: np.ndarray, T_rest, label: str, slide_m: float = 0.0
+) -> str:
     """Lower the held ``i`` along the dense path ``down`` (ending at rest pose ``T_rest`` of its grid) and detach.
-    The checker is left configured with ``ignore_slot=i`` (the cup touches ``i``)."""
+    ``slide_m``: ``down`` lowers the object that far along -x from its rest and then slides it back (a pick's
+    lift reversed, :func:`pick`). The checker is left configured with ``ignore_slot=i`` (the cup touches ``i``)."""
     b = ctx.belief = set_grid_pose(ctx.belief, i, T_rest)  # where the lowering puts it (same tcp as the grasp)
     ctx.checker.update(b, ignore_slot=i)
     with ctx.timed("motion_planning"):
-        why = lift_sweep_problem(b, i, cfg.lift_m) if len(down) > 1 else ""
+        why = lift_sweep_problem(b, i, cfg.lift_m, slide_m=slide_m) if len(down) > 1 else ""
     if why or not ctx.recheck(down):
         return f"lowering is not safe: {why or 'robot collides'} (object still held)"
     why = ctx.execute(down, label, events=[event(len(down) - 1, "detach", None)])

@@ -46,9 +46,12 @@ def footprint(belief: Belief, slot: int) -> np.ndarray:
     return convex_hull_2d(observed.points_world(belief.models, slot))
 
 
-def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
+def lift_sweep_problem(belief: Belief, slot: int, lift_m: float, slide_m: float = 0.0) -> str:
     """Why lifting (or lowering) ``slot`` at its belief pose by ``lift_m`` straight along world z would move it
-    into unsafe space, or "".
+    into unsafe space, or "". ``slide_m`` (metres, at least 0): the lift (lowering) happens after sliding the
+    object that far along -x at rest height (before sliding it back): the same check with the swept cubes and
+    the footprint moved by ``slide_m`` along -x; the exemption of the object's own volume stays at the rest pose,
+    where the object came from (the slide itself is an extraction at no lift, ``primitives.extraction_problem``).
 
     Refused when the grid is not upright (the line would change the top-down projection), when another object's
     observed footprint overlaps this one's (by more than ``OVERLAP_TOL_M``: what was seen contradicts the
@@ -66,10 +69,14 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     the held volume itself; below ``h_lo``, where an observed column's voxel centres were seen free (a silhouette's
     sliver), is the object itself or nothing it moves.
     """
+    if not slide_m >= 0.0:
+        raise ValueError(f"slide_m: must be at least 0, got {slide_m}")
     T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
         return "the grid is not upright"
+    slide = np.array([slide_m, 0.0, 0.0])
     mine = footprint(belief, slot)
+    mine = mine - slide[:2] if len(mine) else mine
     over = []
     for j in np.flatnonzero(np.asarray(belief.models.label) >= 0):
         if j != slot and len(mine) >= 3 and convex_polygons_overlap(mine, footprint(belief, int(j)), OVERLAP_TOL_M):
@@ -90,7 +97,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float) -> str:
     first = np.maximum(top[cols[:, 0], cols[:, 1]] + 1, k_lo)
     ext = np.concatenate([np.c_[cols[first <= k], np.full((first <= k).sum(), k)] for k in range(k_lo, k_hi + 1)])
     local = np.asarray(g.origin_m) + (ext + 0.5) * g.voxel_m
-    pts = local @ T[:3, :3].T + T[:3, 3]
+    pts = local @ T[:3, :3].T + T[:3, 3] - slide
     half = g.voxel_m / 2 * (1 - 1e-3)  # corners a hair inside (float32 poses)
     signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
     corners = pts[:, None, :] + half * signs[None]
