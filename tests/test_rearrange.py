@@ -496,3 +496,38 @@ def test_a_lowering_that_would_end_below_the_planned_rest_is_refused_and_the_rob
         assert world.held is None
         assert world.audit.collisions == []
         assert np.allclose(world.truth.object_poses()[0][:3, 3], ONE_BOX.position, atol=2e-3)
+
+
+def test_a_cone_only_blocker_with_no_placement_is_left_where_it_is(paper, monkeypatch):
+    """A reconstructed object that meets only the target's vision cone (not its sweep or corridor) and has no
+    placement is kept in place (``cone_kept``): rearrange is "ok" and nothing moves. The same object in the sweep,
+    or with ``keep_cone_blockers`` off, fails with the placement's reason. ``blockers`` names a reconstructed
+    object in the cone only as ``cone_only``, and one in the sweep not."""
+    from jaxrecon.planning import rearrange as R
+
+    instance = Instance(name="blocker", n_objects=2, level=1, objects=(FRONT, BEHIND))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=1, time_limit_s=3.0)
+        a = 0
+        ctx.belief = dataclasses.replace(ctx.belief, status=order.mark_reconstructed(ctx.belief.status, a))
+        b = ctx.belief
+        cons = R._centre_sampled(b)
+        none = np.zeros(b.config.workspace.shape, bool)
+        monkeypatch.setattr(R, "_corridor_obstacles", lambda belief, i, cons_ws, lift_m, corridor_m: 0 * cons_ws)
+        monkeypatch.setattr(R, "extraction_hits", lambda *args: ([], 0, ""))
+        monkeypatch.setattr(R, "sweep_and_cone", lambda *args, **kw: (none, cons[a]))  # a in the cone only
+        hit, details = blockers(b, ctx.env.camera, 1)
+        assert hit == [a] and details["cone_only"] == [a]
+        monkeypatch.setattr(R, "plan_placement", lambda *args, **kw: (None, "no placement for the test"))
+        n = world.audit.motions
+        r = rearrange(ctx, 1)
+        assert r.status == "ok" and r.details["cone_kept"] == [a] and r.details["moved"] == {}, r.reason
+        assert f"keeps objects [{a}]" in r.reason and world.audit.motions == n
+        r = R.rearrange(ctx, 1, dataclasses.replace(RearrangeConfig(), keep_cone_blockers=False))
+        assert r.status == "failed" and "no placement for the test" in r.reason, r.reason
+        monkeypatch.setattr(R, "sweep_and_cone", lambda *args, **kw: (cons[a], none))  # a in the sweep
+        hit, details = blockers(b, ctx.env.camera, 1)
+        assert hit == [a] and details["cone_only"] == []
+        r = rearrange(ctx, 1)
+        assert r.status == "failed" and "no placement for the test" in r.reason and r.details["cone_kept"] == []
+        assert world.audit.motions == n and world.audit.collisions == []

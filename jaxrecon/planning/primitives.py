@@ -16,7 +16,9 @@ never raises. Every loop is bounded. Safety (DESIGN.md, "Safety invariants") is 
   by (a) the robot along the whole lift (target exempt only for the cup zone), (b) the held volume at the lifted
   pose by the held check (the shelf), and (c) :func:`stacking.lift_sweep_problem`: observed footprints must not
   overlap (objects do not stack), and the space over the observed top must be known free of other objects'
-  volumes and of unseen space (:mod:`jaxrecon.planning.stacking`).
+  volumes and of unseen space (:mod:`jaxrecon.planning.stacking`). When (c) refuses the lift where the object
+  stands, the pick may slide it along -x at rest height first (checked as an extraction at no lift, and the
+  held volume along the slide by the held checker) and lift it there (c, at the slid pose).
 * Held-volume exemption along the lift and the extraction (and their reverses when putting back): the space the
   held volume sweeps on these two lines is checked before anything moves, cube by cube, against every other
   object's volume and never-observed-free space outside the held object's own rest volume

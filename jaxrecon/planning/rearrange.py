@@ -10,7 +10,11 @@ objects lower than its bottom there, and lowered straight down onto the placemen
 ceiling. Sampled placements are validated by IK with the grasp the pick will use (a continuous family through
 insertion, lowering and retreat) before anything moves; then the blocker is picked, carried and set down
 (:mod:`jaxrecon.planning.grasping`), every motion planned and checked with the held object's plausible volume.
-All loops are bounded.
+A reconstructed object that meets only the vision cone (not the sweep, not the tool corridor) and has no
+placement, even after making room, is left where it is when ``RearrangeConfig.keep_cone_blockers`` is set
+(``details["cone_kept"]``): the cone asks for visibility, not safety, so the extraction stays as safe, and the
+occlusion the kept object leaves is revealed later by the algorithm's reveal moves (or the trial ends with it
+reported). All loops are bounded.
 """
 
 from __future__ import annotations
@@ -68,6 +72,9 @@ class RearrangeConfig(GraspConfig):
     #: Heights (metres above the rest) at which an object is carried in over lower objects when no placement is
     #: reachable at its lift (:func:`carry_heights`, :attr:`grasping.PlaceGoal.T_carry`); () never.
     carry_m: tuple = (0.04, 0.06, 0.08, 0.10, 0.12, 0.14)
+    #: Leave a reconstructed object that meets only the vision cone where it is when it has no placement (module
+    #: docs); False: ``rearrange`` fails then.
+    keep_cone_blockers: bool = True
 
 
 #: Radius (metres) of the tool's corridor kept clear for a pick: the suction cup's radius (12.5 mm) plus the
@@ -211,7 +218,7 @@ def blockers(
     check meets (``primitives.extraction_hits`` on the belief as the pick will carry it,
     :func:`primitives.with_grasp_cuts` with ``max_depth_m``; None: no cut), and every reconstructed object whose
     volume meets its tool corridor (:func:`tool_corridor`, radius ``corridor_m``, outside ``i``'s own volume) or
-    its vision cone.
+    its vision cone (those meeting only the cone: ``details["cone_only"]``).
     An unreconstructed object that meets only the cone is left where it is (``details["cone_left"]``): ``i``
     is fully revealed, so no object truly stands between it and the camera, and an unreconstructed object's
     volume there is its unseen depth, which moving ``i`` out cannot hit. One that meets only the corridor (not the
@@ -239,6 +246,7 @@ def blockers(
         "hidden_in_sweep": int(hidden.sum()),
         "cone_left": [j for j in in_cone if j not in rec],
         "corridor_left": [j for j in in_corridor if j not in rec],
+        "cone_only": [j for j in in_cone if j in rec],
     }
 
 
@@ -308,8 +316,9 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
     """Clear object ``i``'s sweep volume and vision cone of other objects (see the module docs).
 
     "refused" when ``i`` is not a known object or a blocker is not reconstructed (nothing moved); "ok" when no
-    blocker is left; "failed" with the reason otherwise. ``details``: ``blockers`` (at the start), ``moved``
-    (slot -> (x, y, yaw) placement), ``room`` (the objects moved to make room, in order) and the region's sizes.
+    blocker is left (or only cone blockers left with no placement, ``cfg.keep_cone_blockers``); "failed" with the
+    reason otherwise. ``details``: ``blockers`` (at the start), ``moved`` (slot -> (x, y, yaw) placement), ``room``
+    (the objects moved to make room, in order), ``cone_kept`` (cone blockers left in place) and the region's sizes.
     """
     t0 = time.perf_counter()
     _reset(ctx)
@@ -341,23 +350,35 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         return _done(ctx, "refused", f"blockers {unrec} of object {i} are not reconstructed", t0, **details)
     moved: dict = {}
     room: list = []
-    details["moved"], details["room"] = moved, room
-    bound = 2 * len(hit) + 1 + cfg.room_moves
-    for _ in range(bound):  # each round moves one object, never one twice: bounded by the objects in the shelf
+    kept: list = []
+    details["moved"], details["room"], details["cone_kept"] = moved, room, kept
+    bound = 3 * len(hit) + 1 + cfg.room_moves
+    for _ in range(bound):  # each round moves or keeps one object, never one twice: bounded by the objects
         with ctx.timed("pose_generation"):
             sweep, cone = sweep_and_cone(ctx.belief, ctx.env.camera, i)
-            now, _ = find()
+            now, now_details = find()
+        now = [j for j in now if j not in kept]
         if not now:
+            if kept:
+                return _done(ctx, "ok", f"the vision cone keeps objects {kept} (no placement)", t0, **details)
             return _done(ctx, "ok", "" if moved else f"object {i} has no blockers", t0, **details)
         if any(j in moved for j in now):
             return _done(ctx, "failed", f"moved blockers {sorted(moved)} still block object {i}", t0, **details)
         cons_ws = workspace_cons(ctx.belief)
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in now}
-        j, why = _movable_first(ctx, min(now, key=lambda s: front[s]), i, moved, cfg)
+        first = min(now, key=lambda s: front[s])
+        keepable = cfg.keep_cone_blockers and first in now_details["cone_only"]
+        j, why = _movable_first(ctx, first, i, moved, cfg)
+        if why and keepable:
+            kept.append(first)
+            continue
         if why:
             return _done(ctx, "failed", why, t0, **details)
         goal, why = _placement_or_room(ctx, j, sweep | cone | cons_ws[i], moved, room, cfg)
         if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
+            continue
+        if goal is None and keepable:
+            kept.append(first)
             continue
         if goal is None:
             return _done(ctx, "failed", why, t0, **details)

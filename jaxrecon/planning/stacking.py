@@ -20,6 +20,12 @@ conservative check of the swept space itself (:func:`lift_sweep_problem`): the v
 space. That check refuses some lifts the assumption makes safe (partly seen neighbours' plausible volumes take in
 the occluded band around their surfaces), but it checks the held object's motion against the belief, which
 safety asks of every motion.
+
+One view seldom shows free the thin strip over an object's back top edge (its voxels straddle the edge, and the
+cubes over the last observed column reach past it). When that refuses the lift, the pick slides the object along
+-x at rest height first (``grasping.GraspConfig.slides_m``) and lifts it there: the slide is the start of an
+extraction at no lift (``primitives.extraction_problem`` with ``lift_m=0``), and :func:`lift_sweep_problem` with
+``slide_m`` checks the lift over the slid object's columns, which no longer reach the strip.
 """
 
 from __future__ import annotations
