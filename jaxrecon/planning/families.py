@@ -36,9 +36,9 @@ FIRST_SEEDS_FRACTION = 0.25
 @dataclasses.dataclass(frozen=True)
 class Chain:
     """A :func:`family`'s straight chain end -> touch -> lift -> out as joint paths (each (K, 7), tcp steps of at
-    most 5 mm, first to last configuration included): ``approach`` end -> touch, ``lift`` touch -> lift,
-    ``extract`` lift -> out. Kinematics only: a caller executes them after a dense re-check
-    (:meth:`Planner.checked`) with the checker configured for the line."""
+    most 5 mm, first to last configuration included): ``approach`` end -> touch, ``lift`` touch -> lift (through
+    :func:`family_chain`'s ``T_touch_via`` when given), ``extract`` lift -> out. Kinematics only: a caller
+    executes them after a dense re-check (:meth:`Planner.checked`) with the checker configured for the line."""
 
     approach: np.ndarray
     lift: np.ndarray

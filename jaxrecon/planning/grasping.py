@@ -223,7 +223,8 @@ def lift_slide(ctx: Planner, b_held: Belief, i: int, cfg: GraspConfig) -> tuple[
 
 def receding_boxes(boxes: np.ndarray, lo: np.ndarray, hi: np.ndarray, lift_m: float) -> tuple[int, ...]:
     """Indices of the axis-aligned shelf boxes (K, 2, 3) that lifting a volume with bounding box ``lo``-``hi``
-    (world, metres) and then pulling it along -x cannot bring closer to any of its points.
+    (world, metres) and pulling it along -x (in either order or in parts: a pick's slide, lift and pull) cannot
+    bring closer to any of its points.
 
     The distance from a point to a box is the norm of the per-axis gaps. Lifting changes only the z gap, which
     cannot shrink if the box does not start above the point (box ``lo_z <= lo[2]``); pulling along -x changes
