@@ -1,6 +1,7 @@
 """A pick that slides its object before the lift (jaxrecon.planning.grasping), in the sims World: unseen space over
 the object's back top edge refuses the lift where it stands; the pick slides it 12 mm along -x at rest height,
-lifts and pulls it out, and the put-back returns it, all with zero ground-truth collisions."""
+lifts and pulls it out, and the put-back returns it, all with zero ground-truth collisions. The put-back's lowering
+is checked on the belief the pick's lift was checked on."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 
 from jaxrecon.perception import volumes
 from jaxrecon.planning.grasping import GraspConfig, pick, put_back
-from jaxrecon.planning.primitives import Planner, grasp_point, mark_outside_empty
+from jaxrecon.planning.primitives import Planner, grasp_point, mark_outside_empty, set_grid_pose, workspace_cons
 from jaxrecon.planning.stacking import lift_sweep_problem
 from sims.instances import Instance, ObjectSpec
 from sims.world import World
@@ -77,3 +78,41 @@ def test_a_pick_slides_the_object_out_from_under_an_unseen_strip_and_puts_it_bac
     now = world.truth.object_poses()[0]
     np.testing.assert_allclose(now[:3, 3], start[:3, 3], atol=3e-3)
     np.testing.assert_allclose(now[:3, :3], start[:3, :3], atol=1e-2)
+
+
+def test_a_put_back_lowers_on_the_belief_its_lift_was_checked_on(scene):
+    """The put-back's lowering is the pick's lift reversed, with nothing but the held object moved since: it is
+    checked on the belief the lift was checked on. A later belief that marks the space over the object's rest top
+    never observed free (as a held volume shrunk by sensing leaves the object's own former space) refuses that
+    sweep, yet the put-back lowers and detaches, with zero ground-truth collisions."""
+    world, ctx = scene
+    ctx.sense()
+    start = world.truth.object_poses()[0].copy()
+    cfg = GraspConfig()
+    p, why = pick(ctx, 0, cfg)
+    assert p is not None, why
+    T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
+    b_rest = set_grid_pose(ctx.belief, 0, T_rest)
+    m, g, ws = b_rest.models, b_rest.models.grid, b_rest.config.workspace
+    opt = np.asarray(volumes.optimistic(m))[0]
+    held = np.asarray(volumes.plausible_volumes(b_rest))[0] | opt
+    cols = np.argwhere(opt.any(axis=2))
+    k_top = int(np.flatnonzero(held.any(axis=(0, 1))).max())
+    T = np.asarray(m.T_world_grid, np.float64)[0]
+    layers = [np.c_[cols, np.full(len(cols), k)] for k in range(k_top + 1, k_top + 4)]  # within the 2 cm lift
+    pts = T[:3, 3] + np.asarray(g.origin_m) + (np.concatenate(layers) + 0.5) * g.voxel_m
+    net = np.array(ctx.belief.net_occluded)
+    idx = np.floor((pts - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
+    own = np.asarray(workspace_cons(b_rest, exact=False))[0]  # the held object's own space is exempt anyway
+    idx = idx[~own[idx[:, 0], idx[:, 1], idx[:, 2]]]
+    assert len(idx) > 0
+    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    ctx.belief = dataclasses.replace(ctx.belief, net_occluded=jnp.asarray(net))
+    later = set_grid_pose(ctx.belief, 0, T_rest)
+    assert "never-observed-free" in lift_sweep_problem(later, 0, cfg.lift_m, slide_m=p.slide_m)
+    assert lift_sweep_problem(p.lift_belief, 0, cfg.lift_m, slide_m=p.slide_m) == ""
+
+    assert put_back(ctx, p, cfg) == ""
+    assert world.held is None and ctx.held_slot is None and world.audit.collisions == []
+    now = world.truth.object_poses()[0]
+    np.testing.assert_allclose(now[:3, 3], start[:3, 3], atol=3e-3)

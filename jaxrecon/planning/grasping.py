@@ -69,6 +69,10 @@ class Pick:
       ignore_boxes: shelf boxes the lift and the pull cannot approach (:func:`receding_boxes`), not checked against
         the held object on those lines.
       slide_m: how far the object slid along -x at rest height before its lift, metres (0: lifted where it stood).
+      lift_belief: the belief the pick's lift check passed on (the held volume at rest, before the attach). The
+        put-back's lowering is that lift reversed on the same joint path, in a world where nothing but the held
+        object has moved since, so it is checked on this belief (:func:`put_back`), not on a later one whose held
+        volume has shrunk and no longer covers the object's own former space.
     """
 
     slot: int
@@ -79,6 +83,7 @@ class Pick:
     q_out: np.ndarray | None = None
     ignore_boxes: tuple = ()
     slide_m: float = 0.0
+    lift_belief: Belief | None = None
 
     @property
     def q_touch(self) -> np.ndarray:
@@ -177,7 +182,7 @@ def pick(
     ctx.held_slot, ctx.T_tcp_grid = i, grasp_offset(b_held, i, ctx.kin.fk(approach[-1:])[0])
     held_pts = slot_points(b_held, i, volumes.plausible_volumes(b_held)[i])
     ignore = receding_boxes(np.asarray(ctx.env.shelf.boxes), held_pts.min(0), held_pts.max(0), cfg.lift_m)
-    p = Pick(i, approach, lift, executed=[approach[-1:]], ignore_boxes=ignore, slide_m=slide_m)
+    p = Pick(i, approach, lift, executed=[approach[-1:]], ignore_boxes=ignore, slide_m=slide_m, lift_belief=b_held)
 
     def fail(reason: str) -> tuple[None, str]:
         return None, f"{reason}; {recovery_note(put_back(ctx, p, cfg))}"
@@ -263,7 +268,8 @@ def recovery_note(problem: str) -> str:
 def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
     """Holding ``p.slot``: back to the post-extraction pose if the robot left it (planned, held checker), then
     the executed straight segments reversed (each re-checked with the held checker, from the configuration
-    nearest to where the robot is), lower with the lift reversed and detach, retreat along the approach reversed.
+    nearest to where the robot is), lower with the lift reversed (its sweep checked on :attr:`Pick.lift_belief`)
+    and detach, retreat along the approach reversed.
     "" or why not (the message says whether the object is still held)."""
     i = p.slot
     ctx.checker.update(ctx.belief, held_slot=i, T_tcp_grid=ctx.T_tcp_grid)
@@ -287,7 +293,7 @@ def put_back(ctx: Planner, p: Pick, cfg: GraspConfig) -> str:
     if np.max(np.abs(down[0] - ctx.q())) > 1e-6:
         return "not on the lift line (object still held)"
     T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
-    why = _lower_and_release(ctx, i, cfg, down, T_rest, f"place back {i}", slide_m=p.slide_m)
+    why = _lower_and_release(ctx, i, cfg, down, T_rest, f"place back {i}", slide_m=p.slide_m, lift_belief=p.lift_belief)
     if why:
         return why
     retreat = p.approach[::-1]
@@ -314,15 +320,25 @@ def _plan_and_go(ctx: Planner, q_goal: np.ndarray, plan_label: str, label: str) 
 
 
 def _lower_and_release(
-    ctx: Planner, i: int, cfg: GraspConfig, down: np.ndarray, T_rest, label: str, slide_m: float = 0.0
+    ctx: Planner,
+    i: int,
+    cfg: GraspConfig,
+    down: np.ndarray,
+    T_rest,
+    label: str,
+    slide_m: float = 0.0,
+    lift_belief: Belief | None = None,
 ) -> str:
     """Lower the held ``i`` along the dense path ``down`` (ending at rest pose ``T_rest`` of its grid) and detach.
     ``slide_m``: ``down`` lowers the object that far along -x from its rest and then slides it back (a pick's
-    lift reversed, :func:`pick`). The checker is left configured with ``ignore_slot=i`` (the cup touches ``i``)."""
+    lift reversed, :func:`pick`). The lowering's sweep is checked on ``lift_belief`` when given (a put-back:
+    :attr:`Pick.lift_belief`), else on the current belief; the robot along ``down`` on the current belief. The
+    checker is left configured with ``ignore_slot=i`` (the cup touches ``i``)."""
     b = ctx.belief = set_grid_pose(ctx.belief, i, T_rest)  # where the lowering puts it (same tcp as the grasp)
     ctx.checker.update(b, ignore_slot=i)
     with ctx.timed("motion_planning"):
-        why = lift_sweep_problem(b, i, cfg.lift_m, slide_m=slide_m) if len(down) > 1 else ""
+        swept = b if lift_belief is None else lift_belief
+        why = lift_sweep_problem(swept, i, cfg.lift_m, slide_m=slide_m) if len(down) > 1 else ""
     if why or not ctx.recheck(down):
         return f"lowering is not safe: {why or 'robot collides'} (object still held)"
     why = ctx.execute(down, label, events=[event(len(down) - 1, "detach", None)])
