@@ -369,15 +369,12 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         first = min(now, key=lambda s: front[s])
         keepable = cfg.keep_cone_blockers and first in now_details["cone_only"]
         j, why = _movable_first(ctx, first, i, moved, cfg)
-        if why and keepable:
-            kept.append(first)
-            continue
-        if why:
-            return _done(ctx, "failed", why, t0, **details)
-        goal, why = _placement_or_room(ctx, j, sweep | cone | cons_ws[i], moved, room, cfg)
-        if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
-            continue
-        if goal is None and keepable:
+        goal = None
+        if not why:
+            goal, why = _placement_or_room(ctx, j, sweep | cone | cons_ws[i], moved, room, cfg)
+            if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
+                continue
+        if goal is None and keepable:  # no way to move it: leave it in the cone
             kept.append(first)
             continue
         if goal is None:

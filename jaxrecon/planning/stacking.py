@@ -81,8 +81,7 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float, slide_m: float 
     if not np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):  # within 0.06 degrees (IK leaves a hair of tilt)
         return "the grid is not upright"
     slide = np.array([slide_m, 0.0, 0.0])
-    mine = footprint(belief, slot)
-    mine = mine - slide[:2] if len(mine) else mine
+    mine = footprint(belief, slot) - slide[:2]  # (K, 2), K >= 0
     over = []
     for j in np.flatnonzero(np.asarray(belief.models.label) >= 0):
         if j != slot and len(mine) >= 3 and convex_polygons_overlap(mine, footprint(belief, int(j)), OVERLAP_TOL_M):
