@@ -30,10 +30,23 @@ def scene(paper):
     world.close()
 
 
+def _mark_unseen(b, idx: np.ndarray):
+    """``b`` with the workspace voxels ``idx`` (N, 3) never observed free."""
+    net = np.array(b.net_occluded)
+    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return dataclasses.replace(b, net_occluded=jnp.asarray(net))
+
+
+def _ws_index(b, pts_world: np.ndarray) -> np.ndarray:
+    """(N, 3) workspace voxel index of each world point (N, 3)."""
+    ws = b.config.workspace
+    return np.floor((pts_world - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
+
+
 def _unseen_over_the_back_edge(b):
     """``b`` with the workspace voxels just inside the back face of object 0's last observed column, over its
     plausible top up to the lift, never observed free (the strip a single view leaves over a back top edge)."""
-    m, g, ws = b.models, b.models.grid, b.config.workspace
+    m, g = b.models, b.models.grid
     T = np.asarray(m.T_world_grid, np.float64)[0]
     opt = np.asarray(volumes.optimistic(m))[0]
     held = np.asarray(volumes.plausible_volumes(b))[0] | opt
@@ -42,11 +55,7 @@ def _unseen_over_the_back_edge(b):
     ys = T[1, 3] + g.origin_m[1] + (np.arange(iy.min(), iy.max() + 1) + 0.5) * g.voxel_m
     k_top = int(np.flatnonzero(held.any(axis=(0, 1))).max())
     zs = T[2, 3] + g.origin_m[2] + (k_top + 1.5 + np.arange(4)) * g.voxel_m
-    pts = np.array([(x, y, z) for y in ys for z in zs])
-    idx = np.floor((pts - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
-    net = np.array(b.net_occluded)
-    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return dataclasses.replace(b, net_occluded=jnp.asarray(net))
+    return _mark_unseen(b, _ws_index(b, np.array([(x, y, z) for y in ys for z in zs])))
 
 
 def test_a_pick_slides_the_object_out_from_under_an_unseen_strip_and_puts_it_back(scene):
@@ -93,7 +102,7 @@ def test_a_put_back_lowers_on_the_belief_its_lift_was_checked_on(scene):
     assert p is not None, why
     T_rest = ctx.kin.fk(p.q_touch[None])[0] @ ctx.T_tcp_grid
     b_rest = set_grid_pose(ctx.belief, 0, T_rest)
-    m, g, ws = b_rest.models, b_rest.models.grid, b_rest.config.workspace
+    m, g = b_rest.models, b_rest.models.grid
     opt = np.asarray(volumes.optimistic(m))[0]
     held = np.asarray(volumes.plausible_volumes(b_rest))[0] | opt
     cols = np.argwhere(opt.any(axis=2))
@@ -101,13 +110,11 @@ def test_a_put_back_lowers_on_the_belief_its_lift_was_checked_on(scene):
     T = np.asarray(m.T_world_grid, np.float64)[0]
     layers = [np.c_[cols, np.full(len(cols), k)] for k in range(k_top + 1, k_top + 4)]  # within the 2 cm lift
     pts = T[:3, 3] + np.asarray(g.origin_m) + (np.concatenate(layers) + 0.5) * g.voxel_m
-    net = np.array(ctx.belief.net_occluded)
-    idx = np.floor((pts - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
+    idx = _ws_index(b_rest, pts)
     own = np.asarray(workspace_cons(b_rest, exact=False))[0]  # the held object's own space is exempt anyway
     idx = idx[~own[idx[:, 0], idx[:, 1], idx[:, 2]]]
     assert len(idx) > 0
-    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    ctx.belief = dataclasses.replace(ctx.belief, net_occluded=jnp.asarray(net))
+    ctx.belief = _mark_unseen(ctx.belief, idx)
     later = set_grid_pose(ctx.belief, 0, T_rest)
     assert "never-observed-free" in lift_sweep_problem(later, 0, cfg.lift_m, slide_m=p.slide_m)
     assert lift_sweep_problem(p.lift_belief, 0, cfg.lift_m, slide_m=p.slide_m) == ""
