@@ -139,11 +139,12 @@ def test_perceive_refuses_a_camera_coarser_than_the_belief_assumes(paper):
         perceive(init_belief(dataclasses.replace(cfg, free_camera=tuple(key))), obs)
 
 
-@pytest.mark.parametrize("name", ["5-2-2", "8-2-3", "11-3-7"])
-def test_cut_columns_hold_no_part_of_their_object(paper, name):
+@pytest.mark.parametrize("name,crowded", [("5-2-2", False), ("8-2-3", True), ("11-3-7", True)])
+def test_cut_columns_hold_no_part_of_their_object(paper, name, crowded):
     """After the first view, no true interior point of an object lies
-    in a column the cut clears from its slot, and the cut clears something (most slots' grids are wider than
-    their objects, and their shadows reach past them)."""
+    in a column the cut clears from its slot, with or without the scene's gap, and the cut clears something (most
+    slots' grids are wider than their objects, and their shadows reach past them); in the crowded scenes the gap
+    clears more (shadows beside other objects)."""
     with World(paper.get(name), paper.shelf, paper.camera) as world:
         cfg = PerceptionConfig.for_shelf(world.shelf, camera=world.camera)
         b = perceive(init_belief(cfg), world.observe())
@@ -151,23 +152,62 @@ def test_cut_columns_hold_no_part_of_their_object(paper, name):
         free = ~np.asarray(b.net_occluded)
         rays = convexity.free_points(cfg.workspace, cfg.free_camera)
         labels = np.asarray(m.label)
-        cleared, by_disks, by_points = 0, 0, 0
+        gaps = np.full(len(labels), cfg.min_gap_m)
+        cleared, by_disks, by_points, by_gap = 0, 0, 0, 0
         for s in np.flatnonzero(labels >= 0):
             args = (m, int(s), free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m)
             cut = convexity.excluded_columns(*args, None, False)
             edge = convexity.excluded_columns(*args)
             exact = convexity.excluded_columns(*args, None, False, rays=rays)
             exact_edge = convexity.excluded_columns(*args, rays=rays)
+            gap = convexity.excluded_columns(*args, rays=rays, gaps_m=gaps)
             assert not (edge & ~cut).any() and not (exact_edge & ~exact).any()  # the edge disks are some disks
+            assert not (exact_edge & ~gap).any()  # the gap only adds
             pts = world.truth.interior_points(int(labels[s]), 0.0)
             T = np.asarray(m.T_world_grid[s], np.float64)
             idx = np.floor(((pts - T[:3, 3]) @ T[:3, :3] - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
             ins = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
-            for c in (cut, exact):
+            for c in (cut, exact, gap):
                 assert not c[idx[ins, 0], idx[ins, 1]].any(), (name, int(s))
             cleared += int((np.asarray(volumes.conservative_in_shelf(b))[s] & cut[:, :, None]).sum())
             by_disks, by_points = by_disks + int(edge.sum()), by_points + int(exact_edge.sum())
+            by_gap += int(gap.sum())
         assert cleared > 1000 and by_points > by_disks  # the exact points cut more columns
+        assert by_gap > by_points if crowded else by_gap >= by_points  # and the scene's gap more still
+
+
+def test_the_gap_keeps_a_column_out_only_within_the_gap_of_another_footprint():
+    """A seen part ``H`` (a 2 cm square) and another object's footprint ``K`` (a 3 cm square) 3 cm to its side,
+    in a grid of 6 mm columns: with a 1 cm gap, the columns wholly within 1 cm of ``K`` (less 0.5 mm of rounding
+    and the inscribed polygon's 2 %) are cut; a column with a corner farther out is kept unless the plain cut (no
+    gap) already cuts it; and no column with a point farther than 1 cm from ``K`` and outside conv(K + H) is cut."""
+    hull = np.array([[0.0, 0.0], [0.02, 0.0], [0.02, 0.02], [0.0, 0.02]])
+    other = np.array([[0.0, 0.05], [0.03, 0.05], [0.03, 0.08], [0.0, 0.08]])
+    v, n = 0.006, 24
+    xs = -0.04 + np.arange(n + 1) * v
+    corners = np.stack(np.meshgrid(xs, xs + 0.02, indexing="ij"), axis=-1).reshape(-1, 2)
+
+    def cut(gap_m):
+        inside = convexity._inside_others([(other, gap_m)], hull, corners, corners.min(0) - 1, corners.max(0) + 1)
+        return convexity._columns_of(inside.reshape(n + 1, n + 1, -1))
+
+    def dist_to_k(p):  # distance from points (..., 2) to the square K
+        d = np.maximum(np.maximum(other.min(0) - p, p - other.max(0)), 0.0)
+        return np.linalg.norm(d, axis=-1)
+
+    c = corners.reshape(n + 1, n + 1, 2)
+    quad = np.stack([c[:-1, :-1], c[1:, :-1], c[:-1, 1:], c[1:, 1:]], axis=2)  # (n, n, 4, 2) column corners
+    far = dist_to_k(quad).max(axis=2)  # a column's farthest corner from K
+    plain, with_gap = cut(0.0), cut(0.01)
+    assert not (plain & ~with_gap).any()
+    assert with_gap[far < 0.01 * np.cos(np.pi / convexity.GAP_POLYGON_VERTICES) - 5e-4].all()
+    assert (with_gap & ~plain).sum() > 20
+    # Soundness: a column cut by the gap alone holds no point p with conv(H + {p}) at least 1 cm from K. Its
+    # corners lie in one region, so its centre does: conv(H + {centre}) comes within 1 cm of K.
+    centre = quad.mean(axis=2)
+    for i, j in np.argwhere(with_gap & ~plain):
+        seg = centre[i, j][None] + np.linspace(0, 1, 201)[:, None, None] * (hull[None] - centre[i, j][None, None])
+        assert dist_to_k(seg.reshape(-1, 2)).min() < 0.01
 
 
 def test_a_reconstructed_objects_own_free_voxels_cut_its_unseen_back_soundly(paper):

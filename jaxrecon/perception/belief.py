@@ -44,6 +44,10 @@ class PerceptionConfig:
         it the convexity cut uses each free voxel centre's exact free point on its pixel's line of sight
         (:func:`convexity.free_points`) instead of a disk of ``free_lateral_m``, and :func:`perceive` refuses
         frames from another camera. ``for_shelf(..., camera=)`` sets it.
+      min_gap_m: ASSUMPTION of the scene: objects the robot never moved stand at least this far apart (their
+        top-down projections), metres. The convexity cut (:mod:`convexity`) then keeps a partly seen object's
+        volume this far from the others' observed footprints. The default, 1 cm, is the benchmark's: the
+        paper's 90 instances keep at least 1.04 cm, the scene generator 1.5 cm. 0: objects only do not overlap.
     """
 
     workspace: VoxelGrid
@@ -58,6 +62,7 @@ class PerceptionConfig:
     side_margin_m: float = 0.012
     free_lateral_m: float = 0.01
     free_camera: tuple[float, ...] | None = None
+    min_gap_m: float = 0.01
 
     @staticmethod
     def for_shelf(

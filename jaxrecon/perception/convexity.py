@@ -8,7 +8,9 @@ from the floor up to its top. What the belief has seen constrains ``F``:
 * ``F`` contains the object's observed footprint ``H`` (:mod:`jaxrecon.perception.footprint`: the convex hull of
   back-projected surface points of the object);
 * ``F`` holds no point observed free below the object's top (a free point in a column over ``F`` would lie in
-  the object), and no point of another object's observed footprint (the projections do not overlap).
+  the object), and no point of another object's observed footprint (the projections do not overlap); with a
+  scene gap ``g`` (``PerceptionConfig.min_gap_m``, ASSUMPTION: objects that never moved stand at least ``g``
+  apart, as the benchmark's scenes are laid out), no point within ``g`` of one either.
 
 So if a disk ``D`` known to hold a point outside ``F`` lies inside ``conv(H + {p})``, then ``p`` is not in ``F``
 (``conv(H + {p})`` would lie in ``F``). A workspace voxel centre labelled observed free is within
@@ -41,6 +43,9 @@ from jaxrecon.polygons import convex_hull_2d
 
 #: Radius of the disk about another object's footprint point, metres (the points are float32 back-projections).
 POINT_RADIUS_M = 1e-4
+#: Vertices of the polygon inscribed in a gap's disk (:func:`_inside_others`): it lies inside the disk, so the
+#: region it gives is inside the true one (within 2 % of the gap of it at 16).
+GAP_POLYGON_VERTICES = 16
 #: Margin of every containment test, metres (on the side of keeping a column).
 EPS_M = 1e-7
 #: Float32 rounding of the highest seen surface point's height, metres.
@@ -176,6 +181,7 @@ def excluded_columns(
     edge_only: bool = True,
     use_others: bool = True,
     rays: tuple[np.ndarray, np.ndarray] | None = None,
+    gaps_m: np.ndarray | None = None,
 ) -> np.ndarray:
     """(X, Y) bool: the columns of ``slot``'s grid that hold no part of its object (module docs), for an upright
     grid of a slot that never moved; all False when nothing can be said (fewer than 2 footprint points, no
@@ -196,6 +202,9 @@ def excluded_columns(
       use_others: also the other objects' footprints (their relative poses must be the true ones).
       rays: optional :func:`free_points` of the camera that labelled ``free`` (with ``free`` only): a free centre
         with a certain pixel is replaced by its exact free point, a disk of ``FREE_POINT_RADIUS_M``.
+      gaps_m: optional (n_slots,) per other slot, metres: how far apart its top-down projection and this one's
+        are known to stand (ASSUMPTION of the scene, ``PerceptionConfig.min_gap_m``; only for pairs whose
+        relative pose is the scene's, i.e. neither moved); None: 0 (disjoint only).
 
     Free centres below :func:`top_lower_bound_m` less ``free_lateral_m`` count (the point their pixel saw free is
     within that of them, so below the object's top); with ``rays``, exact free points below that bound less
@@ -229,7 +238,9 @@ def excluded_columns(
     disks = [xy[keep]]
     radii = [np.broadcast_to(r_xy, (len(xy),))[keep]]
     others = _other_footprints(models, slot) if use_others else []
-    for pts in others:
+    gaps = np.zeros(len(np.asarray(models.label))) if gaps_m is None else np.asarray(gaps_m, np.float64)
+    others = [(pts, float(gaps[k])) for k, pts in others]
+    for pts, _ in others:
         pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
         disks.append(pts)
         radii.append(np.full(len(pts), POINT_RADIUS_M))
@@ -343,34 +354,48 @@ def _columns_of(inside: np.ndarray) -> np.ndarray:
 SCALES = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 
 
-def _other_footprints(models: ObjectModels, slot: int) -> list[np.ndarray]:
-    """The kept footprint points (world xy, (M, 2)) of every other active slot with an upright grid."""
+def _other_footprints(models: ObjectModels, slot: int) -> list[tuple[int, np.ndarray]]:
+    """(slot, kept footprint points (world xy, (M, 2))) of every other active slot with an upright grid."""
     T = np.asarray(models.T_world_grid, np.float64)
     return [
-        observed.points_world(models, int(k))
+        (int(k), observed.points_world(models, int(k)))
         for k in np.flatnonzero(np.asarray(models.label) >= 0)
         if k != slot and np.allclose(T[k, :3, 2], [0, 0, 1], atol=1e-6)
     ]
 
 
-def _inside_others(others: list[np.ndarray], hull: np.ndarray, corners: np.ndarray, lo, hi) -> np.ndarray:
+def gap_polygon(radius_m: float) -> np.ndarray:
+    """(GAP_POLYGON_VERTICES, 2) a counter-clockwise regular polygon inscribed in the disk of ``radius_m`` about
+    the origin (metres): every point of it lies in the disk."""
+    t = 2 * np.pi * np.arange(GAP_POLYGON_VERTICES) / GAP_POLYGON_VERTICES
+    return radius_m * np.stack([np.cos(t), np.sin(t)], axis=1)
+
+
+def _inside_others(others: list[tuple[np.ndarray, float]], hull: np.ndarray, corners: np.ndarray, lo, hi) -> np.ndarray:
     """(C, R) bool: the corners (C, 2), world xy, inside each region (R of them) that another object's observed
     footprint ``K`` (the hull of one of ``others``' point sets) keeps the object out of: for ``s >= 0``, a point
     ``p`` inside ``(1 + s) K - s H`` is ``(1 + s) x - s h`` with ``x`` in ``K`` and ``h`` in ``H``, so ``x`` lies
     on the segment from ``p`` to ``h``, in ``conv(H + {p})``; were ``p`` in the object's projection, so would ``x``
-    be, inside the other's. That region is convex: a column whose
-    four corners lie inside it (by ``POINT_RADIUS_M``) for one ``s`` and one ``K`` is excluded (``s = 0``: inside
-    ``K``). For corners and ``H`` in the box ``lo``..``hi``, ``x`` is too, so footprints outside it are skipped.
+    be, inside the other's. With the pair's gap ``g`` (each of ``others`` is (points, g), metres) ``K`` becomes
+    ``K + P``, ``P`` the polygon inscribed in the disk of ``g`` less twice the points' rounding
+    (:func:`gap_polygon`): its points lie nearer than ``g`` to the other object, so the object's projection holds
+    none. That region is convex: a column whose four corners lie inside it (by ``POINT_RADIUS_M``) for one ``s``
+    and one ``K`` is excluded (``s = 0``: inside ``K``, or ``K + P``). For corners and ``H`` in the box
+    ``lo``..``hi``, ``x`` is too, so footprints outside it (grown by the gap) are skipped.
     :func:`excluded_columns` needs the four corners of a column in one region, so each region has its column."""
     regions = []
-    for pts in others:
+    for pts, gap_m in others:
+        r = max(gap_m - 2 * POINT_RADIUS_M, 0.0)
         other = convex_hull_2d(pts)
-        if len(other) < 3 or np.any(other.max(axis=0) < lo) or np.any(other.min(axis=0) > hi):
+        if len(other) < (1 if r > 0 else 3) or np.any(other.max(axis=0) + r < lo) or np.any(other.min(axis=0) - r > hi):
             continue
-        # The region's edge normals are K's and -H's (a Minkowski sum of convex polygons); its support along n
-        # is (1 + s) h_K(n) + s h_-H(n). Along every such normal the corner must lie inside.
-        normal = np.concatenate([_edge_normals(other), _edge_normals(-hull)])
+        # The region's edge normals are K's, P's and -H's (a Minkowski sum of convex polygons); its support along
+        # n is (1 + s) (h_K(n) + h_P(n)) + s h_-H(n). Along every such normal the corner must lie inside.
+        grown = [gap_polygon(r)] if r > 0 else []
+        normal = np.concatenate([_edge_normals(p) for p in [other, -hull, *grown] if len(p) >= 2])
         h_k, h_minus_h = (other @ normal.T).max(axis=0), (-hull @ normal.T).max(axis=0)
+        if grown:
+            h_k = h_k + (grown[0] @ normal.T).max(axis=0)
         along = corners @ normal.T  # (C, A)
         for s in SCALES:
             regions.append(np.all(along <= (1 + s) * h_k + s * h_minus_h - POINT_RADIUS_M, axis=-1))

@@ -450,7 +450,8 @@ def _plausible_volumes(belief: Belief) -> np.ndarray:
 def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
     """Clear (in place) from ``cons`` (n_max, X, Y, Z) the grid columns that their object cannot reach
     (:func:`convexity.excluded_columns`; ASSUMPTION: upright convex objects on the floor that do not stack, the
-    paper's): for never-moved, unreconstructed slots from the workspace's free space; for reconstructed slots
+    paper's; and ``PerceptionConfig.min_gap_m`` between never-moved pairs): for never-moved, unreconstructed slots
+    from the workspace's free space; for reconstructed slots
     (moved or not) from their own grids' free voxels, whose never-observed back (sensing seldom shows the face
     away from the tool) would otherwise stay in the volume to the grid's edge. The own-grid cut is a fact about the
     object's shape in its grid frame (objects are rigid; the grid's z is their upright axis), so a carried grid,
@@ -469,7 +470,9 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
     free = ~np.asarray(belief.net_occluded)
     rays = None if cfg.free_camera is None else convexity.free_points(cfg.workspace, cfg.free_camera)
     models = jax.tree.map(np.asarray, belief.models)  # numpy leaves: many small reads below
+    still = ~np.asarray(belief.moved)
     for s in todo:
+        gaps = np.where(still & still[s], cfg.min_gap_m, 0.0)  # the scene's gap holds between never-moved pairs
         unseen = cons[s] & (weight[s] == 0) if own[s] else cons[s]  # a reconstructed slot: only its unseen part
         cols = unseen.any(axis=2)
         if not cols.any():
@@ -482,11 +485,11 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
         w_s, t_s = m_s.weight[s], m_s.tsdf[s]
         key = (cfg, s, bool(own[s]), bool(upright), memo.digest(
             (w_s > 0) & (t_s <= 0), (w_s > 0) & (t_s > 0), m_s.T_world_grid, m_s.footprint_xy, m_s.footprint_h,
-            m_s.label, m_s.seen_top_z[s], cols, np.zeros(0) if own[s] else free,
+            m_s.label, m_s.seen_top_z[s], cols, np.zeros(0) if own[s] else free, gaps,
         ))  # every input of excluded_columns  # fmt: skip
         cut = _cut_cache.get(key, lambda: convexity.excluded_columns(
             m_s, s, None if own[s] else free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols,
-            use_others=upright, rays=None if own[s] else rays,
+            use_others=upright, rays=None if own[s] else rays, gaps_m=gaps,
         ))  # fmt: skip
         cons[s] &= ~cut[:, :, None]
 
@@ -516,7 +519,7 @@ def _claimed(models: ObjectModels, evidence: np.ndarray | None = None) -> np.nda
 def _minus_observed_others(belief: Belief, cons: np.ndarray, slot: int, claimed: np.ndarray | None = None) -> None:
     """Clear (in place) the voxels of ``cons[slot]`` whose centres fall in voxels another active slot was observed
     to fill (:func:`_claimed`). ASSUMPTION: objects do not overlap, and observed voxels lie within about one voxel
-    of their object (:mod:`tsdf`; the benchmark's objects stand at least 1.5 cm apart). A partly seen object's
+    of their object (:mod:`tsdf`; the benchmark's objects stand at least 1 cm apart). A partly seen object's
     never-observed grid otherwise spans the objects in front of it that hide it. ``claimed``: optional (B, X, Y, Z)
     bool ``_claimed(belief.models)`` already computed (it depends on the models only)."""
     m = belief.models
