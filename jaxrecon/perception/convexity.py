@@ -237,9 +237,7 @@ def excluded_columns(
     keep = np.all((xy >= lo) & (xy <= hi), axis=1)
     disks = [xy[keep]]
     radii = [np.broadcast_to(r_xy, (len(xy),))[keep]]
-    others = _other_footprints(models, slot) if use_others else []
-    gaps = np.zeros(len(np.asarray(models.label))) if gaps_m is None else np.asarray(gaps_m, np.float64)
-    others = [(pts, float(gaps[k])) for k, pts in others]
+    others = _other_footprints(models, slot, gaps_m) if use_others else []
     for pts, _ in others:
         pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
         disks.append(pts)
@@ -354,11 +352,12 @@ def _columns_of(inside: np.ndarray) -> np.ndarray:
 SCALES = (0.0, 0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
 
 
-def _other_footprints(models: ObjectModels, slot: int) -> list[tuple[int, np.ndarray]]:
-    """(slot, kept footprint points (world xy, (M, 2))) of every other active slot with an upright grid."""
+def _other_footprints(models: ObjectModels, slot: int, gaps_m=None) -> list[tuple[np.ndarray, float]]:
+    """(kept footprint points (world xy, (M, 2)), gap to ``slot`` (metres: ``gaps_m[k]``, or 0 without
+    ``gaps_m``)) of every other active slot ``k`` with an upright grid."""
     T = np.asarray(models.T_world_grid, np.float64)
     return [
-        (int(k), observed.points_world(models, int(k)))
+        (observed.points_world(models, int(k)), 0.0 if gaps_m is None else float(gaps_m[k]))
         for k in np.flatnonzero(np.asarray(models.label) >= 0)
         if k != slot and np.allclose(T[k, :3, 2], [0, 0, 1], atol=1e-6)
     ]
