@@ -15,7 +15,9 @@ def points_inside(obj: ObjectSpec, T_world_obj: np.ndarray, points_world: np.nda
       T_world_obj: (4, 4) pose of the object's centre (bounding-box centre) in the world frame.
       points_world: (..., 3) points in the world frame, metres.
       pad_m: grow the shape by this distance, metres (an L-infinity pad for boxes, radial and
-        vertical for cylinders).
+        vertical for cylinders, along every facet's normal for meshes).
+
+    A mesh's occupancy is its collision hull (:class:`sims.meshes.MeshShape`), the shape the world collides with.
 
     Returns:
       (...,) bool.
@@ -29,4 +31,6 @@ def points_inside(obj: ObjectSpec, T_world_obj: np.ndarray, points_world: np.nda
     if obj.shape == "cylinder":
         radial = np.hypot(local[..., 0], local[..., 1]) <= obj.radius + pad_m
         return radial & (np.abs(local[..., 2]) <= obj.height / 2 + pad_m)
+    if obj.shape == "mesh":
+        return obj.mesh_shape().contains(local, pad_m)
     raise NotImplementedError(f"no ground-truth occupancy for shape {obj.shape!r}")

@@ -74,12 +74,22 @@ class ObjectSpec:
             return self.size[2] / 2
         if self.shape == "cylinder":
             return self.height / 2
-        raise NotImplementedError(f"no analytic extent for shape {self.shape!r}")
+        return self.mesh_shape().height / 2
+
+    def mesh_shape(self):
+        """The :class:`sims.meshes.MeshShape` of a mesh object (MeshError for an unknown reference)."""
+        if self.shape != "mesh":
+            raise ValueError(f"a {self.shape!r} has no mesh")
+        from sims.meshes import load_mesh
+
+        return load_mesh(self.mesh)
 
     def footprint_radius(self) -> float:
         """Radius of the smallest circle about the centre that holds the footprint, metres."""
         if self.shape == "box":
             return 0.5 * math.hypot(self.size[0], self.size[1])
+        if self.shape == "mesh":
+            return float(np.max(np.linalg.norm(self.mesh_shape().footprint(), axis=1)))
         return self.radius
 
     def to_json(self) -> dict[str, Any]:
@@ -241,34 +251,56 @@ def parse_object(d: Any, *, instance: str, index: int) -> ObjectSpec:
     mesh = _require(d, "mesh", where=at)
     if not isinstance(mesh, str) or not mesh:
         raise InstanceError(f"expected a mesh reference such as 'ycb:NAME', got {mesh!r}", **at, field="mesh")
-    raise InstanceError(f"mesh objects ({mesh!r}) are not supported by this version of sims", **at, field="shape")
+    from sims.meshes import MeshError, load_mesh
+
+    try:
+        load_mesh(mesh)
+    except MeshError as e:
+        raise InstanceError(str(e), **at, field="mesh") from None
+    return ObjectSpec(shape, position, yaw, mesh=mesh)
 
 
 # ----------------------------------------------------------------------------- geometry checks
 
 
 def footprint_polygon(obj: ObjectSpec) -> np.ndarray | None:
-    """Corners (4, 2) of a box's footprint in the shelf frame, counter-clockwise; None for cylinders."""
-    if obj.shape != "box":
+    """The footprint in the shelf frame as a counter-clockwise convex polygon (k, 2): a box's 4 corners, a mesh's
+    collision hull projected; None for cylinders."""
+    if obj.shape == "box":
+        hx, hy = obj.size[0] / 2, obj.size[1] / 2
+        local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+    elif obj.shape == "mesh":
+        local = obj.mesh_shape().footprint()
+    else:
         return None
-    hx, hy = obj.size[0] / 2, obj.size[1] / 2
     c, s = math.cos(obj.yaw), math.sin(obj.yaw)
-    local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
     R = np.array([[c, -s], [s, c]])
     return local @ R.T + np.array(obj.position[:2])
+
+
+def _point_polygon_distance(P: np.ndarray, c: np.ndarray) -> float:
+    """Signed distance from point ``c`` (2,) to the convex CCW polygon ``P`` (k, 2): negative inside."""
+    e = np.roll(P, -1, axis=0) - P
+    t = np.clip(np.einsum("ij,ij->i", c - P, e) / np.einsum("ij,ij->i", e, e), 0.0, 1.0)
+    d = float(np.min(np.linalg.norm(c - (P + t[:, None] * e), axis=1)))
+    inside = np.all(e[:, 0] * (c[1] - P[:, 1]) - e[:, 1] * (c[0] - P[:, 0]) >= 0)
+    return -d if inside else d
 
 
 def footprint_distance(a: ObjectSpec, b: ObjectSpec) -> float:
     """Distance between two footprints in the floor plane, metres; negative means overlap depth.
 
     Exact for box-box (separating axes give the overlap depth), box-cylinder and
-    cylinder-cylinder; positive distances between two boxes are exact as well.
+    cylinder-cylinder; positive distances between two boxes are exact as well. Meshes are their collision hulls'
+    projections (polygons).
     """
     pa, pb = np.array(a.position[:2]), np.array(b.position[:2])
     if a.shape == "cylinder" and b.shape == "cylinder":
         return float(np.linalg.norm(pa - pb) - a.radius - b.radius)
     if a.shape == "cylinder":
         a, b = b, a
+    if b.shape == "cylinder" and a.shape == "mesh":
+        return _point_polygon_distance(footprint_polygon(a), pb) - b.radius
     if b.shape == "cylinder":
         # box a, circle b: distance from circle centre to the rectangle, minus the radius.
         c, s = math.cos(a.yaw), math.sin(a.yaw)
@@ -330,7 +362,7 @@ def object_distance(a: ObjectSpec, b: ObjectSpec) -> float:
 def object_bounds(obj: ObjectSpec) -> tuple[np.ndarray, np.ndarray]:
     """Axis-aligned bounds (low (3,), high (3,)) of an object in the shelf frame."""
     p = np.array(obj.position)
-    if obj.shape == "box":
+    if obj.shape in ("box", "mesh"):
         corners = footprint_polygon(obj)
         lo_xy, hi_xy = corners.min(0), corners.max(0)
     else:

@@ -1,6 +1,7 @@
 """Rendering the static camera: depth (camera z, metres), segmentation labels, optional RGB.
 
-Labels follow :mod:`jaxrecon.env`: object ids 0..n-1 for geoms named ``obj{i}``,
+Labels follow :mod:`jaxrecon.env`: object ids 0..n-1 for geoms named ``obj{i}`` (or ``obj{i}_visual``, a mesh's
+drawn geom; geoms of group 3, such as a mesh's collision hull, are not drawn),
 ``SEG_ROBOT`` for the robot's geoms, ``SEG_SHELF`` for ``shelf_*`` geoms, and
 ``SEG_BACKGROUND`` where nothing is hit.
 """
@@ -15,7 +16,7 @@ import numpy as np
 from jaxrecon.env import SEG_BACKGROUND, SEG_ROBOT, SEG_SHELF, CameraInfo, CameraIntrinsics
 
 ROBOT_BODY = re.compile(r"^(link\d+|tool)$")
-OBJECT_GEOM = re.compile(r"^obj(\d+)$")
+OBJECT_GEOM = re.compile(r"^obj(\d+)(?:_visual)?$")
 
 
 def geom_labels(model: mujoco.MjModel) -> np.ndarray:

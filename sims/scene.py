@@ -103,6 +103,28 @@ def robot_mjcf(placement: RobotPlacement | None = None) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def _mesh_object(root: ET.Element, body: ET.Element, i: int, shape, rgba: str) -> None:
+    """Object ``i``'s geoms for a mesh (:class:`sims.meshes.MeshShape`): ``obj{i}``, its capped convex hull, collides
+    and is not drawn (group 3); ``obj{i}_visual``, the model's own mesh, is drawn and never collides. The body's
+    inertia is that of the hull, filled with the model's mass."""
+    asset = root.find("asset")
+    if asset is None:
+        asset = ET.Element("asset")
+        root.insert(list(root).index(root.find("worldbody")), asset)
+    vert = " ".join(f"{v:.6g}" for v in shape.vertices.ravel())
+    face = " ".join(str(int(k)) for k in shape.faces.ravel())
+    ET.SubElement(asset, "mesh", name=f"obj{i}_visual", vertex=vert, face=face, inertia="shell")
+    ET.SubElement(asset, "mesh", name=f"obj{i}_hull", vertex=" ".join(f"{v:.9g}" for v in shape.hull_vertices.ravel()))
+    ET.SubElement(
+        body, "geom", name=f"obj{i}", type="mesh", mesh=f"obj{i}_hull", group="3", rgba=rgba, contype="1",
+        conaffinity="1", mass=f"{shape.mass_kg:.6g}",
+    )  # fmt: skip
+    ET.SubElement(
+        body, "geom", name=f"obj{i}_visual", type="mesh", mesh=f"obj{i}_visual", group="0", rgba=rgba, contype="0",
+        conaffinity="0", mass="0",
+    )  # fmt: skip
+
+
 def build_mjcf(
     instance: Instance | None,
     shelf: ShelfSpec | None = None,
@@ -200,7 +222,7 @@ def build_mjcf(
                     density="500",
                 )
             else:
-                raise NotImplementedError(f"object {i}: shape {obj.shape!r} has no MJCF builder yet")
+                _mesh_object(root, body, i, obj.mesh_shape(), rgba)
 
     if robot_root is not None:
         for body in robot_root.findall("worldbody/body"):

@@ -521,7 +521,7 @@ class GroundTruth:
 
     def interior_points(self, i: int, inset_m: float, step_m: float = 0.003) -> np.ndarray:
         """(N, 3) world points on a ``step_m`` lattice inside object ``i`` at its current pose (held or not), at
-        least ``inset_m`` from its surface (boxes and cylinders; meshes raise ValueError), metres."""
+        least ``inset_m`` from its surface, metres (a mesh's surface is its collision hull's)."""
         o = self._w.instance.objects[i]
         if o.shape == "box":
             h = np.asarray(o.size, np.float64) / 2 - inset_m
@@ -533,7 +533,11 @@ class GroundTruth:
             local = np.stack(np.meshgrid(xy, xy, np.arange(-hz, hz + 1e-9, step_m), indexing="ij"), -1).reshape(-1, 3)
             local = local[np.hypot(local[:, 0], local[:, 1]) <= r]
         else:
-            raise ValueError(f"interior_points: object {i} is a {o.shape!r}; only boxes and cylinders")
+            shape = o.mesh_shape()
+            h = shape.extents / 2
+            axes = [np.arange(-a, a + 1e-9, step_m) for a in h]
+            local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+            local = local[shape.contains(local, -inset_m)]
         T = self.object_poses()[i]
         return local @ T[:3, :3].T + T[:3, 3]
 
