@@ -16,6 +16,7 @@ import numpy as np
 
 from experiments.pictures import PALETTE
 from jaxrecon.perception import order, volumes
+from sims.instances import footprint_polygon
 
 STATUS_NAMES = {order.HIDDEN: "hidden", order.PARTIAL: "partial", order.REVEALED: "revealed",
                 order.RECONSTRUCTED: "reconstructed"}  # fmt: skip
@@ -63,16 +64,16 @@ def object_models(belief) -> list[dict]:
 
 
 def true_volume_m3(obj) -> float | None:
-    """The volume of an object spec, m^3 (None for a mesh)."""
+    """The volume of an object spec, m^3 (a mesh's is its collision hull's)."""
     if obj.shape == "box":
         return float(np.prod(obj.size))
     if obj.shape == "cylinder":
         return math.pi * obj.radius**2 * obj.height
-    return None
+    return obj.mesh_shape().volume_m3
 
 
 def footprint(obj, n: int = 48) -> np.ndarray | None:
-    """(M, 2) closed outline of an object's footprint in the world's (x, y), metres (None for a mesh)."""
+    """(M, 2) closed outline of an object's footprint in the world's (x, y), metres (a mesh's: its hull's)."""
     x, y = obj.position[0], obj.position[1]
     if obj.shape == "cylinder":
         a = np.linspace(0, 2 * math.pi, n + 1)
@@ -82,7 +83,8 @@ def footprint(obj, n: int = 48) -> np.ndarray | None:
         corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy], [-hx, -hy]])
         c, s = math.cos(obj.yaw), math.sin(obj.yaw)
         return corners @ np.array([[c, s], [-s, c]]) + [x, y]
-    return None
+    ring = footprint_polygon(obj)
+    return np.vstack([ring, ring[:1]])
 
 
 def _colour(slot: int) -> tuple[float, float, float]:

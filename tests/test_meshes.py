@@ -10,7 +10,15 @@ import numpy as np
 import pytest
 
 from sims.geometry import points_inside
-from sims.instances import Instance, InstanceError, ObjectSpec, check_scene, footprint_distance, parse_instances
+from sims.instances import (
+    Instance,
+    InstanceError,
+    ObjectSpec,
+    check_scene,
+    footprint_distance,
+    footprint_polygon,
+    parse_instances,
+)
 from sims.meshes import MAX_HULL_VERTICES, MeshError, load_mesh, ycb_names
 from sims.world import World
 
@@ -140,3 +148,15 @@ def test_a_mesh_world_renders_the_model_and_collides_with_its_hull(paper):
         assert ("obj1", "obj2") in names or ("obj2", "obj1") in names
     finally:
         w.close()
+
+
+def test_the_reconstruction_picture_outlines_a_mesh_by_its_hull():
+    from scipy.spatial import ConvexHull
+
+    from experiments.reconstruction import footprint, true_volume_m3
+
+    obj = on_floor(ObjectSpec("mesh", (0.15, 0.05, 0.0), 0.7, mesh="ycb:025_mug"))
+    ring = footprint(obj)
+    np.testing.assert_allclose(ring[0], ring[-1])
+    np.testing.assert_allclose(ring[:-1], footprint_polygon(obj))
+    assert true_volume_m3(obj) == pytest.approx(ConvexHull(obj.mesh_shape().hull_vertices).volume)
