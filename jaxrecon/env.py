@@ -108,6 +108,18 @@ class ShelfGeometry:
 
 
 @dataclasses.dataclass(frozen=True)
+class ScenePriors:
+    """What the robot is told about a scene's objects: ASSUMPTIONS it may plan on, not observations.
+
+    Attributes:
+      prism_objects: every object is an upright prism or cylinder (the paper's boxes and cylinders), not a general
+        shape such as a YCB mesh (``jaxrecon.perception.PerceptionConfig.prism_objects``).
+    """
+
+    prism_objects: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
 class RobotInfo:
     """What the robot knows about itself.
 
@@ -219,6 +231,11 @@ class Environment(Protocol):
 
     @property
     def robot(self) -> RobotInfo: ...
+
+    @property
+    def priors(self) -> ScenePriors:
+        """What the robot may assume about the scene's objects (an environment without it: the defaults)."""
+        ...
 
     def observe(self, rgb: bool = False) -> Observation:
         """Render one frame (depth, segmentation, and RGB when asked) and read the joints."""

@@ -118,6 +118,17 @@ class MeshShape:
         n, d = self.hull_planes[:, :3], self.hull_planes[:, 3]
         return np.all(p @ n.T <= d + pad_m, axis=-1)
 
+    def solid_contains(self, points: np.ndarray, inset_m: float = 0.0) -> np.ndarray:
+        """(...,) bool: the object-frame points lie inside the model's own solid (not its hull: a mug's inside and
+        a scan's dents are outside), at least ``inset_m`` from its surface, to within :data:`SOLID_VOXEL_M` (the
+        solid is voxelised once and kept, per inset)."""
+        lo, occ = _solid(self.ref, round(float(inset_m) / SOLID_VOXEL_M))
+        p = np.asarray(points, np.float64)
+        idx = np.floor((p - lo) / SOLID_VOXEL_M).astype(int)
+        ok = np.all((idx >= 0) & (idx < np.asarray(occ.shape)), axis=-1)
+        idx = np.clip(idx, 0, np.asarray(occ.shape) - 1)
+        return ok & occ[idx[..., 0], idx[..., 1], idx[..., 2]]
+
     def surface_samples(self, spacing_m: float, seed: int = 0) -> np.ndarray:
         """(N, 3) points on the model's own surface, area-weighted, about one per ``spacing_m``^2, object frame."""
         tri = self.vertices[self.faces]
@@ -242,3 +253,74 @@ def load_mesh(ref: str) -> MeshShape:
         mass_kg=float(mass),
         handle_yaw=HANDLE_YAW.get(name),
     )
+
+
+#: Voxel edge of a model's solid (:meth:`MeshShape.solid_contains`), metres.
+SOLID_VOXEL_M = 0.002
+
+
+def _parity_along(v: np.ndarray, f: np.ndarray, axis: int, lo: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """(X, Y, Z) bool: voxel centres inside the mesh by the parity of its crossings on the line through each
+    centre along ``axis`` (an unclosed mesh can get a line wrong; :func:`_solid` takes a vote of three axes)."""
+    a, b = [k for k in range(3) if k != axis]
+    tri = v[f]  # (F, 3, 3)
+    centre = lambda k, n: lo[k] + (np.arange(n) + 0.5) * SOLID_VOXEL_M  # noqa: E731
+    ca, cb, cl = centre(a, shape[a]), centre(b, shape[b]), centre(axis, shape[axis])
+    hits: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    p0, p1, p2 = tri[:, 0], tri[:, 1], tri[:, 2]
+    # The lattice lines whose (a, b) lie in each triangle's (a, b) bounding box.
+    ia0 = np.searchsorted(ca, np.minimum(np.minimum(p0[:, a], p1[:, a]), p2[:, a]))
+    ia1 = np.searchsorted(ca, np.maximum(np.maximum(p0[:, a], p1[:, a]), p2[:, a]))
+    ib0 = np.searchsorted(cb, np.minimum(np.minimum(p0[:, b], p1[:, b]), p2[:, b]))
+    ib1 = np.searchsorted(cb, np.maximum(np.maximum(p0[:, b], p1[:, b]), p2[:, b]))
+    na, nb = ia1 - ia0, ib1 - ib0
+    for da in range(int(na.max(initial=0))):
+        for db in range(int(nb.max(initial=0))):
+            t = np.flatnonzero((da < na) & (db < nb))
+            if len(t) == 0:
+                continue
+            ja, jb = ia0[t] + da, ib0[t] + db
+            qa, qb = ca[ja], cb[jb]
+            # Barycentric coordinates of the line's foot in the triangle's (a, b) projection.
+            x0, y0 = p0[t, a], p0[t, b]
+            e1a, e1b = p1[t, a] - x0, p1[t, b] - y0
+            e2a, e2b = p2[t, a] - x0, p2[t, b] - y0
+            det = e1a * e2b - e2a * e1b
+            ok = np.abs(det) > 1e-18
+            det = np.where(ok, det, 1.0)
+            u = ((qa - x0) * e2b - e2a * (qb - y0)) / det
+            w = (e1a * (qb - y0) - (qa - x0) * e1b) / det
+            inside = ok & (u >= 0) & (w >= 0) & (u + w < 1)  # half-open: a shared edge counts once
+            z = p0[t, axis] + u * (p1[t, axis] - p0[t, axis]) + w * (p2[t, axis] - p0[t, axis])
+            hits.append((ja[inside], jb[inside], z[inside]))
+    occ = np.zeros((shape[a], shape[b], shape[axis]), bool)
+    if hits:
+        ja, jb, z = (np.concatenate(x) for x in zip(*hits))
+        # Crossings below each centre, counted per line: odd means inside.
+        k = np.clip(np.searchsorted(cl, z), 0, shape[axis])  # the first centre above the crossing
+        count = np.zeros((shape[a], shape[b], shape[axis] + 1), np.int32)
+        np.add.at(count, (ja, jb, k), 1)
+        occ = (np.cumsum(count, axis=2)[:, :, : shape[axis]] % 2) == 1
+    return np.moveaxis(occ, (0, 1, 2), (a, b, axis))
+
+
+@functools.lru_cache(maxsize=None)
+def _solid(ref: str, inset_voxels: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(low corner (3,), (X, Y, Z) bool) the model's solid on a :data:`SOLID_VOXEL_M` lattice: the majority of the
+    parity tests along x, y and z; eroded by a ball of ``inset_voxels`` voxels."""
+    if inset_voxels > 0:
+        from scipy.ndimage import binary_erosion
+
+        lo, occ = _solid(ref)
+        r = np.arange(-inset_voxels, inset_voxels + 1)
+        ball = np.sum(np.stack(np.meshgrid(r, r, r, indexing="ij")) ** 2, axis=0) <= inset_voxels**2
+        eroded = binary_erosion(occ, structure=ball, border_value=0)
+        eroded.setflags(write=False)
+        return lo, eroded
+    m = load_mesh(ref)
+    lo = m.vertices.min(0) - SOLID_VOXEL_M
+    shape = tuple(int(n) for n in np.ceil((m.vertices.max(0) + SOLID_VOXEL_M - lo) / SOLID_VOXEL_M))
+    votes = sum(_parity_along(m.vertices, m.faces, k, lo, shape).astype(np.int8) for k in range(3))
+    occ = votes >= 2
+    occ.setflags(write=False)
+    return lo, occ

@@ -27,6 +27,7 @@ from jaxrecon.env import (
     Motion,
     Observation,
     RobotInfo,
+    ScenePriors,
     ShelfGeometry,
 )
 from sims.instances import CameraSpec, Instance, ShelfSpec
@@ -201,6 +202,11 @@ class World:
         return ShelfGeometry(
             inner_size_m=tuple(self.shelf_spec.inner_size), wall_thickness_m=WALL_THICKNESS_M, boxes=boxes
         )
+
+    @property
+    def priors(self) -> ScenePriors:
+        """The scene's stated priors: ``prism_objects`` when every object is a box or a cylinder."""
+        return ScenePriors(prism_objects=all(o.shape in ("box", "cylinder") for o in self.instance.objects))
 
     @property
     def robot(self) -> RobotInfo:
@@ -521,7 +527,8 @@ class GroundTruth:
 
     def interior_points(self, i: int, inset_m: float, step_m: float = 0.003) -> np.ndarray:
         """(N, 3) world points on a ``step_m`` lattice inside object ``i`` at its current pose (held or not), at
-        least ``inset_m`` from its surface, metres (a mesh's surface is its collision hull's)."""
+        least ``inset_m`` from its surface, metres. A mesh's points lie inside its collision hull and inside the model's
+        own solid, which is what the camera sees (a mug's inside is not in it), to within 2 mm."""
         o = self._w.instance.objects[i]
         if o.shape == "box":
             h = np.asarray(o.size, np.float64) / 2 - inset_m
@@ -537,7 +544,7 @@ class GroundTruth:
             h = shape.extents / 2
             axes = [np.arange(-a, a + 1e-9, step_m) for a in h]
             local = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-            local = local[shape.contains(local, -inset_m)]
+            local = local[shape.contains(local, -inset_m) & shape.solid_contains(local, inset_m)]
         T = self.object_poses()[i]
         return local @ T[:3, :3].T + T[:3, 3]
 

@@ -160,3 +160,39 @@ def test_the_reconstruction_picture_outlines_a_mesh_by_its_hull():
     np.testing.assert_allclose(ring[0], ring[-1])
     np.testing.assert_allclose(ring[:-1], footprint_polygon(obj))
     assert true_volume_m3(obj) == pytest.approx(ConvexHull(obj.mesh_shape().hull_vertices).volume)
+
+
+def _winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(N,) the generalised winding number of a triangle mesh about each point (1 inside, 0 outside): the oracle."""
+    tri = vertices[faces]
+    out = np.empty(len(points))
+    for i, q in enumerate(points):
+        a, b, c = tri[:, 0] - q, tri[:, 1] - q, tri[:, 2] - q
+        la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+        det = np.einsum("fi,fi->f", a, np.cross(b, c))
+        den = la * lb * lc + np.einsum("fi,fi->f", a, b) * lc + np.einsum("fi,fi->f", b, c) * la
+        den += np.einsum("fi,fi->f", c, a) * lb
+        out[i] = np.arctan2(det, den).sum() / (2 * np.pi)
+    return out
+
+
+@pytest.mark.parametrize("name", ["025_mug", "003_cracker_box"])
+def test_the_solid_of_a_model_agrees_with_its_winding_number(name):
+    """The voxelised solid (:meth:`MeshShape.solid_contains`) says inside exactly where the mesh's winding number
+    does, but within 2 mm of the surface; the mug's inside is not in its solid though it is in its hull; an inset
+    keeps only points at least that far from the surface."""
+    from scipy.spatial import cKDTree
+
+    m = load_mesh(f"ycb:{name}")
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-m.extents / 2, m.extents / 2, (150, 3))
+    inside = _winding_number(m.vertices, m.faces, p) > 0.5
+    got = m.solid_contains(p)
+    near = cKDTree(m.surface_samples(0.001)).query(p)[0]
+    assert np.all((got == inside) | (near < 0.002))
+    assert np.count_nonzero(got) > 10
+    if name == "025_mug":
+        centre = np.array([[-0.012, 0.0, 0.02]])  # inside the cup, above its bottom
+        assert m.contains(centre)[0] and not m.solid_contains(centre)[0]
+    deep = m.solid_contains(p, inset_m=0.006)
+    assert not np.any(deep & ~got) and np.all(near[deep] > 0.006 - 0.002)

@@ -353,15 +353,62 @@ def test_every_object_lies_in_its_plausible_volume_after_the_first_view(paper, n
     the volumes by 1 cm workspace voxels.)"""
     with World(paper.get(name), paper.shelf, paper.camera) as world:
         belief = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
-        vols = volumes.plausible_volumes(belief)
-        labels = np.asarray(belief.models.label)
-        for oid in range(world.instance.n_objects):
-            pts = world.truth.interior_points(oid, 0.007)
-            slots = np.flatnonzero(labels == oid)
-            if len(slots):
-                assert model_lookup(belief, vols[slots[0]], int(slots[0]), pts).all(), (name, oid)
-            else:
-                assert workspace_lookup(belief, np.asarray(belief.net_occluded), pts).all(), (name, oid)
+        lost = points_outside_volumes(world, belief, 0.007)
+        assert not any(lost), (name, lost)
+
+
+def points_outside_volumes(world, belief, inset_m: float) -> list[int]:
+    """Per object, how many of its true interior points (at least ``inset_m`` inside) lie outside its slot's
+    plausible volume, or, for an object without a slot, outside the never-observed-free space."""
+    vols = volumes.plausible_volumes(belief)
+    labels = np.asarray(belief.models.label)
+    out = []
+    for oid in range(world.instance.n_objects):
+        pts = world.truth.interior_points(oid, inset_m)
+        slots = np.flatnonzero(labels == oid)
+        if len(slots):
+            held = model_lookup(belief, vols[slots[0]], int(slots[0]), pts)
+        else:
+            held = workspace_lookup(belief, np.asarray(belief.net_occluded), pts)
+        out.append(int((~held).sum()))
+    return out
+
+
+def ycb_scene(paper):
+    """Five YCB models; the tomato soup can (0) stands behind the cracker box (1), hidden from the camera."""
+    specs = (
+        ("005_tomato_soup_can", (0.22, 0.0), 0.5),
+        ("003_cracker_box", (0.06, 0.0), 0.0),
+        ("006_mustard_bottle", (0.10, 0.25), 1.0),
+        ("025_mug", (0.08, -0.17), 0.0),
+        ("002_master_chef_can", (0.22, -0.30), 0.0),
+    )
+    from sims.instances import Instance, ObjectSpec, check_scene
+
+    objs = tuple(ObjectSpec("mesh", (x, y, 0.0), yaw, mesh=f"ycb:{n}") for n, (x, y), yaw in specs)
+    objs = tuple(dataclasses.replace(o, position=(*o.position[:2], o.half_height + 0.001)) for o in objs)
+    inst = Instance("ycb-five", 5, 0, objs)
+    check_scene(inst, paper.shelf, min_gap_m=0.015)
+    return inst
+
+
+def test_a_mesh_scene_tells_the_robot_its_objects_are_not_prisms_and_the_volumes_hold_them(paper):
+    """``World.priors`` says a mesh scene's objects are not prisms (a box-and-cylinder scene's are). With that
+    prior the first view's plausible volumes hold every seen model more than 7 mm inside its solid and the hidden
+    one lies in never-observed-free space; with the prism prior the convexity cut's free points (seen beside a
+    scanned model's rounded edges and narrower parts, below its highest point) cut true parts of some models."""
+    with World(paper.get("5-1-1"), paper.shelf, paper.camera) as w:
+        assert w.priors.prism_objects
+    with World(ycb_scene(paper), paper.shelf, paper.camera) as world:
+        assert not world.priors.prism_objects
+        assert world.truth.hidden_objects() == [0]
+        obs = world.observe()
+        lost = {}
+        for prism in (False, True):
+            cfg = PerceptionConfig.for_shelf(world.shelf, camera=world.camera, prism_objects=prism)
+            lost[prism] = points_outside_volumes(world, perceive(init_belief(cfg), obs), 0.007)
+        assert not any(lost[False]), lost
+        assert sum(lost[True]) > 100, lost
 
 
 def test_plausible_volumes_are_cached_per_belief_object(paper, monkeypatch):

@@ -48,6 +48,12 @@ class PerceptionConfig:
         top-down projections), metres. The convexity cut (:mod:`convexity`) then keeps a partly seen object's
         volume this far from the others' observed footprints. The default, 1 cm, is the benchmark's: the
         paper's 90 instances keep at least 1.04 cm, the scene generator 1.5 cm. 0: objects only do not overlap.
+      prism_objects: ASSUMPTION of the scene: every object is an upright prism or cylinder (the paper's boxes and
+        cylinders), so every column over its top-down projection holds it from the floor to its top. The
+        convexity cut (:mod:`convexity`) then also uses space observed free (a point seen free below an object's
+        top lies outside its projection), and a reconstructed object's own free voxels. False for general
+        shapes (meshes such as YCB models: a bottle's neck, a ball's bulge): the cut keeps only what the other
+        objects' footprints and ``min_gap_m`` exclude (their projections are disjoint from this one's).
     """
 
     workspace: VoxelGrid
@@ -63,6 +69,7 @@ class PerceptionConfig:
     free_lateral_m: float = 0.01
     free_camera: tuple[float, ...] | None = None
     min_gap_m: float = 0.01
+    prism_objects: bool = True
 
     @staticmethod
     def for_shelf(

@@ -182,6 +182,7 @@ def excluded_columns(
     use_others: bool = True,
     rays: tuple[np.ndarray, np.ndarray] | None = None,
     gaps_m: np.ndarray | None = None,
+    use_free: bool = True,
 ) -> np.ndarray:
     """(X, Y) bool: the columns of ``slot``'s grid that hold no part of its object (module docs), for an upright
     grid of a slot that never moved; all False when nothing can be said (fewer than 2 footprint points, no
@@ -205,6 +206,8 @@ def excluded_columns(
       gaps_m: optional (n_slots,) per other slot, metres: how far apart its top-down projection and this one's
         are known to stand (ASSUMPTION of the scene, ``PerceptionConfig.min_gap_m``; only for pairs whose
         relative pose is the scene's, i.e. neither moved); None: 0 (disjoint only).
+      use_free: use the free points (``free``, or the slot's own free voxels); False: only the other objects'
+        footprints (with ``use_others``), for objects that need not fill their columns (not prisms).
 
     Free centres below :func:`top_lower_bound_m` less ``free_lateral_m`` count (the point their pixel saw free is
     within that of them, so below the object's top); with ``rays``, exact free points below that bound less
@@ -229,7 +232,9 @@ def excluded_columns(
     local = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
     corners = local @ T[:2, :2].T + T[:2, 3]
     lo, hi = corners.min(axis=0) - free_lateral_m, corners.max(axis=0) + free_lateral_m
-    if free is None:
+    if not use_free:
+        xy, r_xy = np.zeros((0, 2)), free_lateral_m
+    elif free is None:
         xy, r_xy = own_free_xy(models, slot, z_max, trunc_m, free_lateral_m, edge_only), free_lateral_m
     else:
         toward = hull.mean(axis=0)

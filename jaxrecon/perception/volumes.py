@@ -456,19 +456,24 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
     away from the tool) would otherwise stay in the volume to the grid's edge. The own-grid cut is a fact about the
     object's shape in its grid frame (objects are rigid; the grid's z is their upright axis), so a carried grid,
     tilted within the IK's tolerance, is cut as if upright, without the other objects' footprints (whose poses
-    relative to it then mean nothing). Each slot's cut is kept by the content of every input it depends on (the
-    last :data:`CUT_CACHE_SIZE`, :class:`memo.ContentCache`): most slots' inputs do not change between beliefs."""
+    relative to it then mean nothing). With ``PerceptionConfig.prism_objects`` False (general shapes), only the
+    other objects' footprints cut never-moved slots, and reconstructed slots are not cut. Each slot's cut is kept
+    by the content of every input it depends on (the last :data:`CUT_CACHE_SIZE`, :class:`memo.ContentCache`):
+    most slots' inputs do not change between beliefs."""
     active = np.asarray(belief.models.label) >= 0
     codes = np.asarray(order.status_codes(belief.status))
     weight = np.asarray(belief.models.weight)
     fixed = active & ~np.asarray(belief.moved) & (codes < order.RECONSTRUCTED)
-    own = active & (codes == order.RECONSTRUCTED)
+    # The own-grid cut rests on prisms (free voxels of an object's own grid lie outside its projection).
+    own = active & (codes == order.RECONSTRUCTED) & belief.config.prism_objects
     todo = [int(s) for s in np.flatnonzero(fixed | own) if cons[s].any() and (fixed[s] or (weight[s] == 0).any())]
     if not todo:
         return
     cfg = belief.config
     free = ~np.asarray(belief.net_occluded)
     rays = None if cfg.free_camera is None else convexity.free_points(cfg.workspace, cfg.free_camera)
+    if not cfg.prism_objects:  # general shapes: observed free space says nothing of a projection's extent
+        free, rays = None, None
     models = jax.tree.map(np.asarray, belief.models)  # numpy leaves: many small reads below
     still = ~np.asarray(belief.moved)
     for s in todo:
@@ -485,11 +490,11 @@ def convexity_cut(belief: Belief, cons: np.ndarray) -> None:
         w_s, t_s = m_s.weight[s], m_s.tsdf[s]
         key = (cfg, s, bool(own[s]), bool(upright), memo.digest(
             (w_s > 0) & (t_s <= 0), (w_s > 0) & (t_s > 0), m_s.T_world_grid, m_s.footprint_xy, m_s.footprint_h,
-            m_s.label, m_s.seen_top_z[s], cols, np.zeros(0) if own[s] else free, gaps,
+            m_s.label, m_s.seen_top_z[s], cols, np.zeros(0) if own[s] or free is None else free, gaps,
         ))  # every input of excluded_columns  # fmt: skip
         cut = _cut_cache.get(key, lambda: convexity.excluded_columns(
             m_s, s, None if own[s] else free, cfg.workspace, cfg.free_lateral_m, cfg.trunc_m, cols,
-            use_others=upright, rays=None if own[s] else rays, gaps_m=gaps,
+            use_others=upright, rays=None if own[s] else rays, gaps_m=gaps, use_free=cfg.prism_objects,
         ))  # fmt: skip
         cons[s] &= ~cut[:, :, None]
 

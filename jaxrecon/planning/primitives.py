@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxrecon.env import Environment
+from jaxrecon.env import Environment, ScenePriors
 from jaxrecon.perception import footprint, order, volumes
 from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
 from jaxrecon.perception.update import perceive
@@ -122,11 +122,18 @@ class Planner:
 
     @staticmethod
     def create(env: Environment, seed: int = 0, belief: Belief | None = None, **config) -> "Planner":
-        """A context for ``env``; senses once when no belief is given."""
+        """A context for ``env``; senses once when no belief is given (a new belief takes the scene's priors,
+        ``env.priors``)."""
         robot = env.robot
         kin = RobotKinematics(robot)
         checker = BeliefCollisionChecker(robot, env.shelf, floor_band_m=config.get("floor_band_m", 0.01))
-        b = init_belief(PerceptionConfig.for_shelf(env.shelf, camera=env.camera)) if belief is None else belief
+        if belief is None:
+            priors = getattr(env, "priors", None) or ScenePriors()
+            b = init_belief(
+                PerceptionConfig.for_shelf(env.shelf, camera=env.camera, prism_objects=priors.prism_objects)
+            )
+        else:
+            b = belief
         ctx = Planner(env, kin, checker, MotionPlanner(robot, checker, kin), b, np.random.default_rng(seed),
                       jax.random.key(seed), **config)  # fmt: skip
         if belief is None:
