@@ -36,6 +36,8 @@ class AlgorithmResult:
       timings_s: wall seconds by component (``TIMING_KEYS``); calls: number of calls by component.
       remaining_occluded_m3: never-observed-free volume outside every object's volume at the end, m^3.
       failure_reason: "" on success, else why it stopped ("timeout" when the deadline was reached).
+      belief: the final :class:`jaxrecon.perception.Belief` of the run (None: the algorithm keeps none), for the
+        caller to read (the experiments measure its models against the ground truth); never serialised.
     """
 
     success: bool
@@ -45,6 +47,7 @@ class AlgorithmResult:
     calls: dict
     remaining_occluded_m3: float
     failure_reason: str = ""
+    belief: object = dataclasses.field(default=None, repr=False, compare=False)
 
 
 #: Algorithm name -> "module:function" of its ``run``.

@@ -83,7 +83,7 @@ def finish(
     """The end of a run, the same success rule for every algorithm: no stop ``reason``, every known object
     reconstructed, at least ``n_objects`` reconstructed (when given: the baselines know n) and no hideable
     occlusion left (:func:`volumes.hideable_occluded_m3` at most ``HIDDEN_TOL_M3``). Logs the last line
-    (``t0``: the run's start, ``time.perf_counter()`` seconds)."""
+    (``t0``: the run's start, ``time.perf_counter()`` seconds). The result carries the final belief."""
     b = ctx.belief
     codes = np.asarray(order.status_codes(b.status))
     known = np.asarray(b.models.label) >= 0
@@ -101,7 +101,7 @@ def finish(
                 f"{hidden_m3 * 1e6:.0f} cm^3 still hidden"
             )
     say(f"done in {time.perf_counter() - t0:.1f} s: {'success' if success else 'failure: ' + reason}")
-    return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason)
+    return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason, belief=b)
 
 
 def _nothing_hidden(ctx: Planner) -> bool:
