@@ -23,7 +23,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from experiments.trial import TRIAL_FIELDS, TrialSpec, TrialWorker, log_name, record_key
+from experiments.trial import REQUIRED_FIELDS, TrialSpec, TrialWorker, log_name, record_key
 
 TRIALS_FILE = "trials.jsonl"
 SWEEP_FILE = "sweep.json"
@@ -48,7 +48,8 @@ def read_trials(path: str | Path, repair: bool = False) -> list[dict]:
     with ``repair`` it is also cut off the file, so that appends start on a fresh line.
 
     Raises:
-      TrialsFileError: any other line is not a JSON object with the record's fields (the message names it).
+      TrialsFileError: any other line is not a JSON object with the record's fields (the message names it; the
+        accuracy fields, :data:`experiments.trial.ACCURACY_FIELDS`, may be missing: older sweeps lack them).
     """
     path = Path(path)
     if not path.exists():
@@ -83,8 +84,8 @@ def _parse_line(line: bytes, path: Path, number: int) -> dict:
         record = json.loads(line)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise TrialsFileError(f"{path}, line {number}: not JSON ({e})") from None
-    if not isinstance(record, dict) or any(k not in record for k in TRIAL_FIELDS):
-        missing = [k for k in TRIAL_FIELDS if not isinstance(record, dict) or k not in record]
+    if not isinstance(record, dict) or any(k not in record for k in REQUIRED_FIELDS):  # older sweeps: no accuracy
+        missing = [k for k in REQUIRED_FIELDS if not isinstance(record, dict) or k not in record]
         raise TrialsFileError(f"{path}, line {number}: not a trial record (missing {missing})")
     return record
 

@@ -2,13 +2,17 @@
 
 A trial builds a :class:`sims.world.World`, runs ``jaxrecon.algorithms.get(algorithm)`` in it with the deadline
 ``start + timeout_s`` (``time.perf_counter()`` seconds, absolute; the clock starts once the world is built), reads
-the world's ground-truth audit and closes the world. Its record (one line of ``trials.jsonl``) has exactly the
-fields of :data:`TRIAL_FIELDS` (DESIGN.md). A trial succeeds when the algorithm reports success, the world recorded
-zero ground-truth collisions and it ended within its timeout.
+the world's ground-truth audit, measures the algorithm's final belief against the ground truth
+(:func:`experiments.accuracy.object_accuracy`, outside the trial's clock) and closes the world. Its record (one line
+of ``trials.jsonl``) has exactly the fields of :data:`TRIAL_FIELDS`; records of older sweeps lack the
+:data:`ACCURACY_FIELDS`. A trial succeeds when the algorithm reports success, the world recorded zero ground-truth
+collisions and it ended within its timeout; the accuracy does not enter that rule.
 
 The timeout is enforced from outside: :class:`TrialWorker` runs trials in a separate process (spawned, so no JAX or
 MuJoCo state is forked) and the sweep kills that process when a trial runs past ``timeout_s + kill_grace_s(...)``;
-the trial is then recorded as a timeout and a fresh worker takes the next trial. :func:`run_isolated` runs one trial
+the trial is then recorded as a timeout and a fresh worker takes the next trial. Once the algorithm has returned
+(the worker says so) that deadline no longer applies if :data:`FINISH_TIMEOUT_S` from then is later: what follows
+(the accuracy, closing the world) cannot get a trial killed that ended in time. :func:`run_isolated` runs one trial
 that way (the Ray engine's task).
 """
 
@@ -46,12 +50,23 @@ TRIAL_FIELDS = (
     "remaining_occluded_m3",
     "ground_truth_collisions",
     "failure_reason",
+    "accuracy",
+    "mean_iou",
+    "mean_chamfer_m",
+    "accuracy_error",
     "versions",
 )
+#: The fields that older sweeps' records lack (the reconstruction's accuracy): a record needs the others.
+ACCURACY_FIELDS = ("accuracy", "mean_iou", "mean_chamfer_m", "accuracy_error")
+#: The fields every record has, whatever its age.
+REQUIRED_FIELDS = tuple(k for k in TRIAL_FIELDS if k not in ACCURACY_FIELDS)
 #: Distributions whose versions a record carries (plus "python").
 VERSION_PACKAGES = ("jaxrecon", "jax", "mujoco", "ompl", "numpy")
 #: A worker gets this long to start and build the world before the trial's clock starts, seconds.
 SETUP_TIMEOUT_S = 300.0
+#: A worker gets this long to send a trial's record once its algorithm returned (the accuracy takes well under
+#: a second, closing the world less), seconds; it is killed at the later of this and the trial's own deadline.
+FINISH_TIMEOUT_S = 60.0
 #: Prefix of the action lines in a trial's log (the rest of the log is the trial's stdout and stderr).
 ACTION_PREFIX = "action: "
 
@@ -142,12 +157,18 @@ def make_record(
     collisions: list[dict] | None = None,
     failure_reason: str = "",
     versions_: dict | None = None,
+    accuracy: list[dict] | None = None,
+    accuracy_error: str = "",
 ) -> dict:
     """A trial record (:data:`TRIAL_FIELDS`) judged by the benchmark's rule.
 
     ``success`` = ``algorithm_success`` and no ground-truth collision and ``wall_s <= spec.timeout_s``;
     ``failure_reason`` joins the causes ("" on success): the algorithm's reason, the collisions, "timeout ...".
     Unknown values (a killed or crashed trial) are None; missing timing keys are 0. Units: seconds, m^3.
+
+    ``accuracy``: the per-object list of :func:`experiments.accuracy.object_accuracy`, or None with the reason in
+    ``accuracy_error`` ("" when there is a list); ``mean_iou`` and ``mean_chamfer_m`` (metres) are the means over
+    the objects that have a value (:func:`accuracy_means`).
     """
     keys = timing_keys()
     timings_s, calls, collisions = timings_s or {}, calls or {}, list(collisions or [])
@@ -178,8 +199,36 @@ def make_record(
         "remaining_occluded_m3": None if remaining_occluded_m3 is None else float(remaining_occluded_m3),
         "ground_truth_collisions": collisions,
         "failure_reason": "" if success else "; ".join(reasons),
+        "accuracy": None if accuracy is None else list(accuracy),
+        **accuracy_means(accuracy),
+        "accuracy_error": "" if accuracy is not None else (accuracy_error or "not computed"),
         "versions": versions_ if versions_ is not None else versions(),
     }
+
+
+def accuracy_means(accuracy: list[dict] | None) -> dict[str, float | None]:
+    """``{mean_iou, mean_chamfer_m}`` of per-object accuracy records: the means of ``iou`` and ``chamfer_m``
+    (metres) over the objects that have one (an object without a model, or without TSDF surface, has None);
+    None when no object has one."""
+    out = {}
+    for key, name, digits in (("iou", "mean_iou", 4), ("chamfer_m", "mean_chamfer_m", 6)):
+        values = [float(r[key]) for r in accuracy or () if r.get(key) is not None]
+        out[name] = round(sum(values) / len(values), digits) if values else None
+    return out
+
+
+def trial_accuracy(result, world) -> tuple[list[dict] | None, str]:
+    """(per-object accuracy, "") of an algorithm's result's final belief (``result.belief``) in ``world`` (still
+    open), or (None, why not): no belief, or the measurement failed (never raises)."""
+    try:
+        belief = getattr(result, "belief", None)
+        if belief is None:
+            return None, "no final belief: the algorithm returned none"
+        from experiments.accuracy import object_accuracy
+
+        return object_accuracy(belief, world), ""
+    except Exception as e:  # noqa: BLE001 - the record must survive any failure of the measurement
+        return None, f"accuracy failed: {_describe(e)}"[:300]
 
 
 def _describe(exc: BaseException) -> str:
@@ -203,12 +252,20 @@ def _log_counts(path: str | None) -> tuple[int, int]:
     return len(lines), sum(1 for line in lines if _RECONSTRUCTED_LINE.match(line))
 
 
-def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None, hooks: TrialHooks | None = None) -> dict:
+def run_trial(
+    spec: TrialSpec,
+    on_start=None,
+    versions_: dict | None = None,
+    hooks: TrialHooks | None = None,
+    on_stop=None,
+) -> dict:
     """Run one trial in this process and return its record (no hard timeout here: see :class:`TrialWorker`).
 
     An algorithm that raises (or cannot be imported, or a world that cannot be built) gives a failed record with
-    the exception in ``failure_reason``; nothing is raised. ``on_start()`` is called when the trial's clock starts;
-    ``hooks`` (:class:`TrialHooks`) observe the trial.
+    the exception in ``failure_reason``; nothing is raised. ``on_start()`` is called when the trial's clock starts,
+    ``on_stop()`` when it stops (the algorithm returned or raised; then come the audit, ``hooks.on_end``, the
+    accuracy of the final belief, :func:`trial_accuracy`, and closing the world); ``hooks`` (:class:`TrialHooks`)
+    observe the trial.
     """
     from jaxrecon.algorithms import get
     from sims.world import World
@@ -235,7 +292,7 @@ def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None, hoo
         except Exception as e:
             return make_record(
                 spec, algorithm_success=False, n_reconstructed=None, actions=0, wall_s=0.0,
-                failure_reason=f"setup: {_describe(e)}", versions_=vers,
+                failure_reason=f"setup: {_describe(e)}", versions_=vers, accuracy_error="no trial: setup failed",
             )  # fmt: skip
         try:
             n_objects = spec.instance.n_objects if spec.algorithm != "ours" else None
@@ -254,9 +311,12 @@ def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None, hoo
                 if log_file is not None:
                     log_file.write("# " + traceback.format_exc().replace("\n", "\n# ") + "\n")
             wall_s = time.perf_counter() - start
+            if on_stop is not None:
+                on_stop()
             collisions = [c.to_json() for c in world.audit.collisions]
             if hooks.on_end is not None:
                 hooks.on_end(world)
+            accuracy, accuracy_error = trial_accuracy(result, world) if not error else (None, "")
         finally:
             world.close()
         if not error:
@@ -273,12 +333,15 @@ def run_trial(spec: TrialSpec, on_start=None, versions_: dict | None = None, hoo
                     collisions=collisions,
                     failure_reason=str(result.failure_reason or ""),
                     versions_=vers,
+                    accuracy=accuracy,
+                    accuracy_error=accuracy_error,
                 )
             except (AttributeError, TypeError, ValueError) as e:
                 error = f"the algorithm returned {type(result).__name__}, not a valid AlgorithmResult ({_describe(e)})"
         return make_record(
             spec, algorithm_success=False, n_reconstructed=None, actions=actions[0], wall_s=wall_s,
-            collisions=collisions, failure_reason=error, versions_=vers,
+            collisions=collisions, failure_reason=error, versions_=vers, accuracy_error="no final belief: "
+            "the algorithm failed",
         )  # fmt: skip
     finally:
         if log_file is not None:
@@ -297,9 +360,10 @@ def _watch_parent(parent_pid: int) -> None:
 
 
 def _worker_main(conn, parent_pid: int, cpus: frozenset | None = None) -> None:
-    """A worker's loop: receive a :class:`TrialSpec` (None: stop), send ``("started",)`` when its clock starts and
-    ``("done", record)`` at the end. The trial's stdout and stderr (C libraries included) go to its log file.
-    ``cpus``: run on these CPUs only (set before JAX, XLA or torch size their thread pools)."""
+    """A worker's loop: receive a :class:`TrialSpec` (None: stop), send ``("started",)`` when its clock starts,
+    ``("stopped",)`` when it stops and ``("done", record)`` at the end. The trial's stdout and stderr (C libraries
+    included) go to its log file. ``cpus``: run on these CPUs only (set before JAX, XLA or torch size their thread
+    pools)."""
     if cpus:
         os.sched_setaffinity(0, cpus)
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
@@ -320,7 +384,12 @@ def _worker_main(conn, parent_pid: int, cpus: frozenset | None = None) -> None:
             fd = os.open(spec.log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
             os.dup2(fd, 1), os.dup2(fd, 2), os.close(fd)
         try:
-            record = run_trial(spec, on_start=lambda: conn.send(("started",)), versions_=vers)
+            record = run_trial(
+                spec,
+                on_start=lambda: conn.send(("started",)),
+                on_stop=lambda: conn.send(("stopped",)),
+                versions_=vers,
+            )
         finally:
             if saved is not None:
                 sys.stdout.flush(), sys.stderr.flush()
@@ -340,17 +409,27 @@ class TrialWorker:
       context: a multiprocessing context (default: "spawn").
       setup_timeout_s: seconds a worker may take to start and build the world before the trial's clock starts.
       cpus: optional set of CPU indices the worker process runs on (``os.sched_setaffinity``); None: all.
+      finish_timeout_s: seconds a worker may take to send the record once the algorithm returned (the trial is
+        killed at the later of this and its own deadline).
     """
 
-    def __init__(self, context=None, setup_timeout_s: float = SETUP_TIMEOUT_S, cpus=None):
+    def __init__(
+        self,
+        context=None,
+        setup_timeout_s: float = SETUP_TIMEOUT_S,
+        cpus=None,
+        finish_timeout_s: float = FINISH_TIMEOUT_S,
+    ):
         self._cpus = frozenset(int(c) for c in cpus) if cpus else None
         self._ctx = context or multiprocessing.get_context("spawn")
         self._setup_timeout_s = float(setup_timeout_s)
+        self._finish_timeout_s = float(finish_timeout_s)
         self._process = None
         self._conn = None
         self.spec: TrialSpec | None = None
         self._submitted = 0.0
         self._started: float | None = None
+        self._stopped: float | None = None
 
     @property
     def busy(self) -> bool:
@@ -371,7 +450,7 @@ class TrialWorker:
             self._kill()
             self._spawn()
         self._conn.send(spec)
-        self.spec, self._submitted, self._started = spec, time.monotonic(), None
+        self.spec, self._submitted, self._started, self._stopped = spec, time.monotonic(), None, None
 
     def waitables(self) -> list:
         """The pipe and the process sentinel to wait on while busy."""
@@ -379,10 +458,15 @@ class TrialWorker:
 
     @property
     def deadline(self) -> float:
-        """``time.monotonic()`` at which the running trial is killed."""
+        """``time.monotonic()`` at which the running trial is killed: ``setup_timeout_s`` after it was submitted
+        until its clock starts, then ``timeout_s + kill_grace_s`` after that, or, once the algorithm returned,
+        ``finish_timeout_s`` after that if later."""
         if self._started is None:
             return self._submitted + self._setup_timeout_s
-        return self._started + self.spec.timeout_s + kill_grace_s(self.spec.timeout_s)
+        deadline = self._started + self.spec.timeout_s + kill_grace_s(self.spec.timeout_s)
+        if self._stopped is not None:
+            deadline = max(deadline, self._stopped + self._finish_timeout_s)
+        return deadline
 
     def poll(self) -> dict | None:
         """The running trial's record if it is over (finished, overran and killed, or crashed), else None."""
@@ -393,6 +477,8 @@ class TrialWorker:
                 message = self._conn.recv()
                 if message[0] == "started":
                     self._started = time.monotonic()
+                elif message[0] == "stopped":
+                    self._stopped = time.monotonic()
                 elif message[0] == "done":
                     self.spec = None
                     return message[1]
@@ -403,20 +489,24 @@ class TrialWorker:
         if time.monotonic() >= self.deadline:
             if self._started is None:
                 return self._lost(f"setup timeout: the world was not ready after {self._setup_timeout_s:g} s")
+            if self._stopped is not None:
+                return self._lost(
+                    f"record timeout: no record {self._finish_timeout_s:g} s after the algorithm returned"
+                )
             elapsed = time.monotonic() - self._started
             return self._lost(f"timeout: killed after {elapsed:.1f} s (limit {self.spec.timeout_s:g} s)")
         return None
 
     def _lost(self, reason: str) -> dict:
         """Kill the worker and record its trial as failed with ``reason``."""
-        spec, started = self.spec, self._started
+        spec, started, stopped = self.spec, self._started, self._stopped
         self._kill()
-        wall_s = 0.0 if started is None else time.monotonic() - started
+        wall_s = 0.0 if started is None else (stopped if stopped is not None else time.monotonic()) - started
         self.spec = None
         actions, reconstructed = _log_counts(spec.log_path)
         return make_record(
             spec, algorithm_success=False, n_reconstructed=reconstructed if spec.log_path else None,
-            actions=actions, wall_s=wall_s, failure_reason=reason,
+            actions=actions, wall_s=wall_s, failure_reason=reason, accuracy_error=f"no final belief: {reason}"[:300],
         )  # fmt: skip
 
     def _kill(self) -> None:

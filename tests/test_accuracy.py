@@ -23,6 +23,8 @@ from experiments.accuracy import (
     voxel_iou,
     zero_crossings,
 )
+from experiments.trial import TRIAL_FIELDS, TrialHooks, TrialSpec, run_trial
+from jaxrecon.algorithms import AlgorithmResult
 from jaxrecon.perception import PerceptionConfig, init_belief, perceive
 from jaxrecon.perception.grid import VoxelGrid
 from sims.geometry import points_inside, surface_points
@@ -227,3 +229,72 @@ def test_a_real_belief_of_ycb_meshes(paper):
         assert [r["mesh"] for r in rows] == [o.mesh for o in objs] and all(r["shape"] == "mesh" for r in rows)
     finally:
         world.close()
+
+
+# ----------------------------------------------------------------------------- the trial record
+
+
+class SlowBelief:
+    """A result whose final belief takes ``delay_s`` to read (a slow accuracy) and may be ``belief``."""
+
+    def __init__(self, result, belief, delay_s: float):
+        self._result, self._belief, self._delay_s = result, belief, delay_s
+
+    def __getattr__(self, name):
+        return getattr(self._result, name)
+
+    @property
+    def belief(self):
+        time.sleep(self._delay_s)
+        return self._belief
+
+
+def fake_run(belief_of, delay_s: float = 0.0):
+    """An algorithm that senses once and returns success with ``belief_of(belief)`` as its final belief."""
+
+    def run(env, *, seed, n_objects=None, deadline_s=None, log=None):
+        b = one_view(env)
+        log("sensed")
+        r = AlgorithmResult(True, 0, 0, {}, {}, 0.0, belief=belief_of(b))
+        return SlowBelief(r, r.belief, delay_s) if delay_s else r
+
+    return run
+
+
+@pytest.fixture(scope="module")
+def spec(paper):
+    return TrialSpec(paper.get("5-1-1"), paper.shelf, paper.camera, "ours", 0, 60.0)
+
+
+def test_a_trial_record_carries_the_accuracy_of_the_final_belief(spec):
+    record = run_trial(spec, hooks=TrialHooks(algorithm=lambda fn: fake_run(lambda b: b)))
+    assert tuple(record) == TRIAL_FIELDS and record["success"], record["failure_reason"]
+    acc = record["accuracy"]
+    assert record["accuracy_error"] == "" and [r["object"] for r in acc] == [0, 1, 2, 3, 4]
+    ious = [r["iou"] for r in acc if r["iou"] is not None]
+    chamfers = [r["chamfer_m"] for r in acc if r["chamfer_m"] is not None]
+    assert len(ious) == 4 and record["mean_iou"] == pytest.approx(np.mean(ious), abs=1e-4)
+    assert len(chamfers) == 4 and record["mean_chamfer_m"] == pytest.approx(np.mean(chamfers), abs=1e-6)
+    assert 0 < record["mean_iou"] < 1 and 0 < record["mean_chamfer_m"] < 0.05
+    json.dumps(record)
+
+
+def test_the_accuracy_is_outside_the_trials_clock(spec):
+    hooks = TrialHooks(algorithm=lambda fn: fake_run(lambda b: None, delay_s=1.5))
+    record = run_trial(spec, hooks=hooks)
+    assert record["success"] and record["wall_s"] < 1.5, record["wall_s"]  # the slow read came after the clock
+
+
+def test_a_failed_accuracy_keeps_the_record(spec):
+    record = run_trial(spec, hooks=TrialHooks(algorithm=lambda fn: fake_run(lambda b: "not a belief")))
+    assert tuple(record) == TRIAL_FIELDS and record["success"]
+    assert record["accuracy"] is None and record["mean_iou"] is None and record["mean_chamfer_m"] is None
+    assert record["accuracy_error"].startswith("accuracy failed: AttributeError")
+    record = run_trial(spec, hooks=TrialHooks(algorithm=lambda fn: fake_run(lambda b: None)))
+    assert record["success"] and record["accuracy"] is None and "no final belief" in record["accuracy_error"]
+
+    def broken(env, **kw):
+        raise RuntimeError("boom")
+
+    record = run_trial(spec, hooks=TrialHooks(algorithm=lambda fn: broken))
+    assert not record["success"] and record["accuracy"] is None and "no final belief" in record["accuracy_error"]

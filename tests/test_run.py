@@ -18,7 +18,7 @@ import textwrap
 import pytest
 
 from experiments.run import RunError, TrialsFileError, plan_trials, read_trials, select_instances
-from experiments.trial import TRIAL_FIELDS, VERSION_PACKAGES
+from experiments.trial import ACCURACY_FIELDS, TRIAL_FIELDS, VERSION_PACKAGES
 from jaxrecon.algorithms import TIMING_KEYS
 
 #: Timeout scale of the tests: the paper's 250 s for 5 objects become 2 s.
@@ -58,6 +58,27 @@ FAKES = textwrap.dedent(
         log("reconstruct(1): failed: something [0.10 s]")
         time.sleep(120)  # ignores its deadline: the runner must kill it
         return _result()
+
+
+    class _SlowToRead:
+        """A result whose final belief takes 3 s to read (a slow accuracy): past the kill deadline (2 s + 1.1 s)."""
+
+        def __init__(self, result):
+            self._result = result
+
+        def __getattr__(self, name):
+            return getattr(self._result, name)
+
+        @property
+        def belief(self):
+            time.sleep(3.0)
+            return None
+
+
+    def slowfinish(env, *, seed, n_objects=None, deadline_s=None, log=None):
+        log("reconstruct(0): ok [1.00 s]")
+        time.sleep(1.0)  # returns well within its 2 s
+        return _SlowToRead(_result(n=n_objects))
 
 
     def broken(env, *, seed, n_objects=None, deadline_s=None, log=None):
@@ -108,7 +129,7 @@ def rows(out) -> list[dict]:
 def sweep(fakes, paper_path, tmp_path_factory):
     """One sweep of every fake on instance 5-1-1 on two workers: {algorithm function: record}."""
     out = tmp_path_factory.mktemp("sweep")
-    algorithms = ",".join(f"fakealgo:{f}" for f in ("sleepy", "ok", "broken", "die", "crash"))
+    algorithms = ",".join(f"fakealgo:{f}" for f in ("sleepy", "ok", "broken", "die", "crash", "slowfinish"))
     result = jaxrecon(fakes, "run", "--algorithms", algorithms, "--instances", paper_path, "--select", "5-1-1",
                       "--seed", 3, "--workers", 2, "--timeout-scale", SCALE, "--out", out)  # fmt: skip
     assert result.returncode == 0, result.stderr
@@ -117,12 +138,15 @@ def sweep(fakes, paper_path, tmp_path_factory):
 
 def test_records_have_exactly_the_designed_fields(sweep):
     _, records, result = sweep
-    assert sorted(records) == ["broken", "crash", "die", "ok", "sleepy"]
+    assert sorted(records) == ["broken", "crash", "die", "ok", "sleepy", "slowfinish"]
     for r in records.values():
         assert tuple(r) == TRIAL_FIELDS
         assert tuple(r["timings_s"]) == TIMING_KEYS and tuple(r["calls"]) == TIMING_KEYS
         assert set(r["versions"]) == {"python", *VERSION_PACKAGES}
         assert r["instance"] == "5-1-1" and r["seed"] == 3 and r["n_objects"] == 5
+        # No fake returns a belief: no accuracy, and the reason.
+        assert r["accuracy"] is None and r["mean_iou"] is None and r["mean_chamfer_m"] is None
+        assert r["accuracy_error"].startswith("no final belief"), r["accuracy_error"]
     assert "ETA" in result.stderr
 
 
@@ -142,7 +166,14 @@ def test_a_trial_past_its_timeout_is_killed_and_recorded_and_the_sweep_goes_on(s
     assert not r["success"] and r["failure_reason"].startswith("timeout"), r["failure_reason"]
     assert r["wall_s"] >= 250 * SCALE and r["actions"] == 2
     assert r["n_reconstructed"] == 1  # read from its log: the successful reconstruct lines
-    assert len(records) == 5  # the other trials ran
+    assert "timeout" in r["accuracy_error"]
+    assert len(records) == 6  # the other trials ran
+
+
+def test_a_trial_that_ended_in_time_is_not_killed_while_its_record_is_made(sweep):
+    r = sweep[1]["slowfinish"]  # its final belief took 3 s to read after it returned at 1 s; the kill was due at 3.1 s
+    assert r["success"] and r["failure_reason"] == "", r["failure_reason"]
+    assert 1.0 <= r["wall_s"] < 2.0 and r["n_reconstructed"] == 5
 
 
 def test_an_algorithm_that_raises_or_dies_is_a_failure(sweep):
@@ -259,6 +290,13 @@ def test_the_ray_engine_gives_the_same_records(fakes, paper_path, tmp_path):
 
 def test_read_trials_cuts_a_torn_tail_and_names_a_corrupt_line(tmp_path):
     good = {k: 0 for k in TRIAL_FIELDS} | {"instance": "5-1-1", "algorithm": "ours", "seed": 0}
+    old = {k: v for k, v in good.items() if k not in ACCURACY_FIELDS}  # an older sweep's record
+    path = tmp_path / "old.jsonl"
+    path.write_text(json.dumps(old) + "\n")
+    assert read_trials(path) == [old]
+    path.write_text(json.dumps({k: v for k, v in good.items() if k != "wall_s"}) + "\n")
+    with pytest.raises(TrialsFileError, match="wall_s"):
+        read_trials(path)
     path = tmp_path / "trials.jsonl"
     path.write_text(json.dumps(good) + "\n" + '{"instance": "5-1')
     assert read_trials(path) == [good] and path.read_text().endswith('"5-1')  # reading alone changes nothing
