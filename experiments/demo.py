@@ -249,6 +249,21 @@ def _picture(belief, truth, path: Path, title: str) -> Path:
     return save_reconstruction_picture(belief, truth, path, title=title)
 
 
+def accuracy_line(record: dict) -> str:
+    """The record's reconstruction accuracy in one line: mean IoU and Chamfer (mm) and the objects they cover, or
+    why there is none."""
+    acc = record.get("accuracy")
+    if not isinstance(acc, list):
+        return f"none ({record.get('accuracy_error') or 'not in the record'})"
+    n_iou = sum(1 for r in acc if r.get("iou") is not None)
+    n_surface = sum(1 for r in acc if r.get("chamfer_m") is not None)
+    iou, chamfer = record.get("mean_iou"), record.get("mean_chamfer_m")
+    iou_text = "—" if iou is None else f"{iou:.3f}"
+    chamfer_text = "—" if chamfer is None else f"{1e3 * chamfer:.2f} mm"
+    return (f"mean IoU {iou_text} ({n_iou} of {len(acc)} objects modelled), "
+            f"mean Chamfer {chamfer_text} ({n_surface} with a TSDF surface)")  # fmt: skip
+
+
 def _report(record: dict, recorder, files: dict[str, Path], echo) -> None:
     """The demo's closing lines: the outcome and the files written."""
     n_rec = record["n_reconstructed"]
@@ -261,6 +276,7 @@ def _report(record: dict, recorder, files: dict[str, Path], echo) -> None:
     )
     if record["failure_reason"]:
         echo(f"  why: {record['failure_reason']}")
+    echo(f"  accuracy: {accuracy_line(record)}")
     if recorder is not None:
         echo(f"  video: {len(recorder)} frames kept of {recorder.rendered} rendered")
     for kind, path in files.items():

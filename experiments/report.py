@@ -1,4 +1,4 @@
-"""The report of a sweep: Table 1, Fig. 5 and the per-component latency table (paper section 7.2).
+"""The report of a sweep: Table 1, Fig. 5, the per-component latency table (paper section 7.2) and the accuracy.
 
 ``jaxrecon report DIR [--out DIR]`` reads ``DIR/trials.jsonl`` (and ``DIR/sweep.json`` for each instance's scenario
 and the timeouts, when there) and writes to the out folder (default DIR):
@@ -8,7 +8,10 @@ and the timeouts, when there) and writes to the out folder (default DIR):
 * ``fig5_time.png``, ``fig5_actions.png``, ``fig5_occlusion.png``: box plots per scenario and algorithm of the
   trial time (s, the timeout as a red line), the number of actions and the remaining occluded volume (cm^3);
   drawn with matplotlib when it can be imported, else with Pillow;
-* ``latency.md``, ``latency.csv``: calls and mean seconds per call by component (the paper's per-call means beside).
+* ``latency.md``, ``latency.csv``: calls and mean seconds per call by component (the paper's per-call means beside);
+* ``accuracy.md``, ``accuracy.csv``: the reconstructions' mean voxel IoU and Chamfer distance (mm) against the ground
+  truth per algorithm x scenario x shape class (box/cylinder, mesh), over the objects of the records that carry
+  them (:mod:`experiments.accuracy`; killed trials and older sweeps' records have none and are not counted).
 """
 
 from __future__ import annotations
@@ -45,6 +48,11 @@ FIG5 = (
     ("fig5_actions.png", "actions", "number of actions", 1.0),
     ("fig5_occlusion.png", "remaining_occluded_m3", "remaining occluded volume (cm³)", 1e6),
 )
+#: The accuracy table's shape classes, by object shape.
+SHAPE_CLASSES = {"box": "box/cylinder", "cylinder": "box/cylinder", "mesh": "mesh"}
+#: The accuracy table's columns (also the CSV's header when no record carries accuracy).
+ACCURACY_COLUMNS = ("algorithm", "scenario", "shape_class", "trials", "objects", "mean_iou", "objects_with_surface",
+                    "mean_chamfer_mm")  # fmt: skip
 
 
 class ReportError(ValueError):
@@ -107,7 +115,9 @@ def failure_cause(record: dict) -> str:
     reason = record["failure_reason"]
     if reason.startswith("timeout") or reason.startswith("setup timeout"):
         return "timeout"
-    if "Error" in reason.split(":")[0] or reason.startswith(("setup:", "worker process died", "ray:")):
+    if "Error" in reason.split(":")[0] or reason.startswith(
+        ("setup:", "worker process died", "ray:", "record timeout")
+    ):
         return "error"
     return "incomplete"
 
@@ -227,10 +237,89 @@ def latency_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_csv(rows: list[dict], path: Path) -> None:
-    """Rows (dicts with the same keys) as CSV; None as an empty cell."""
+# ----------------------------------------------------------------------------- accuracy
+
+
+def accuracy_table(records: list[dict], scenarios: dict[str, str]) -> list[dict]:
+    """Rows ``{algorithm, scenario, shape_class, trials, objects, mean_iou, objects_with_surface, mean_chamfer_mm}``
+    per algorithm x scenario x shape class (:data:`SHAPE_CLASSES`) present, in the paper's order: the means over
+    every object of that class in the records that carry ``accuracy`` (a list; records without one are skipped),
+    of its ``iou`` (``objects``: those with a model) and of its ``chamfer_m`` in mm (``objects_with_surface``).
+    ``trials``: the records with an object of the class. Means are None when no object has a value."""
+    groups = defaultdict(lambda: {"trials": 0, "iou": [], "chamfer_mm": []})
+    for r in records:
+        if not isinstance(r.get("accuracy"), list):
+            continue
+        seen = set()
+        for obj in r["accuracy"]:
+            key = (r["algorithm"], scenarios[r["instance"]], SHAPE_CLASSES.get(obj.get("shape"), str(obj.get("shape"))))
+            g = groups[key]
+            if key not in seen:
+                seen.add(key)
+                g["trials"] += 1
+            if obj.get("iou") is not None:
+                g["iou"].append(float(obj["iou"]))
+            if obj.get("chamfer_m") is not None:
+                g["chamfer_mm"].append(1e3 * float(obj["chamfer_m"]))
+    rows = []
+    classes = list(dict.fromkeys(SHAPE_CLASSES.values()))
+
+    def class_key(c: str) -> tuple:
+        return (classes.index(c) if c in classes else len(classes), c)
+
+    for algorithm in algorithm_order(a for a, _, _ in groups):
+        for scenario in sorted({s for a, s, _ in groups if a == algorithm}, key=scenario_key):
+            for shape_class in sorted({c for a, s, c in groups if (a, s) == (algorithm, scenario)}, key=class_key):
+                g = groups[(algorithm, scenario, shape_class)]
+                rows.append(
+                    {
+                        "algorithm": algorithm,
+                        "scenario": scenario,
+                        "shape_class": shape_class,
+                        "trials": g["trials"],
+                        "objects": len(g["iou"]),
+                        "mean_iou": round(float(np.mean(g["iou"])), 4) if g["iou"] else None,
+                        "objects_with_surface": len(g["chamfer_mm"]),
+                        "mean_chamfer_mm": round(float(np.mean(g["chamfer_mm"])), 3) if g["chamfer_mm"] else None,
+                    }
+                )
+    return rows
+
+
+def accuracy_markdown(rows: list[dict], records: list[dict]) -> str:
+    """The accuracy table as markdown (``records``: all of the sweep's, to say how many carry no accuracy)."""
+    without = sum(1 for r in records if not isinstance(r.get("accuracy"), list))
+    lines = [
+        "# Reconstruction accuracy",
+        "",
+        "Each object's model at the end of its trial against the true object at its final pose: the voxel IoU of",
+        "its plausible volume (5 mm lattice) and the Chamfer distance of its TSDF surface to the true surface (mm).",
+        "Means over the objects of every trial that carries accuracy (IoU: objects with a model; Chamfer: objects",
+        f"with a TSDF surface). Trials without accuracy (killed, or recorded before it existed): {without} of "
+        f"{len(records)}.",
+        "",
+    ]
+    if not rows:
+        return "\n".join(lines + ["No trial record carries accuracy."]) + "\n"
+
+    def num(v, fmt):
+        return "—" if v is None else format(v, fmt)
+
+    lines += ["| algorithm | scenario | shapes | trials | objects | mean IoU | objects with surface | "
+              "mean Chamfer (mm) |", "|---|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for r in rows:
+        lines.append(
+            f"| {r['algorithm']} | {r['scenario']} | {r['shape_class']} | {r['trials']} | {r['objects']} | "
+            f"{num(r['mean_iou'], '.3f')} | {r['objects_with_surface']} | {num(r['mean_chamfer_mm'], '.2f')} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(rows: list[dict], path: Path, fieldnames=None) -> None:
+    """Rows (dicts with the same keys) as CSV; None as an empty cell. ``fieldnames``: the header (default: the
+    first row's keys; needed for no rows)."""
     with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(f, fieldnames=list(fieldnames or rows[0]))
         writer.writeheader()
         for r in rows:
             writer.writerow({k: "" if v is None else v for k, v in r.items()})
@@ -369,8 +458,8 @@ def fig5(records, scenarios, timeouts, out: Path, backend: str = "auto") -> dict
 
 
 def write_report(folder: str | Path, out: str | Path | None = None, backend: str = "auto") -> dict[str, Path]:
-    """Write Table 1 (md, csv), Fig. 5 (3 PNG) and the latency table (md, csv) of the sweep in ``folder`` to
-    ``out`` (default ``folder``). Returns {file name: path}.
+    """Write Table 1 (md, csv), Fig. 5 (3 PNG), the latency table (md, csv) and the accuracy table (md, csv) of the
+    sweep in ``folder`` to ``out`` (default ``folder``). Returns {file name: path}.
 
     Raises:
       ReportError: no trials in ``folder``.
@@ -386,5 +475,9 @@ def write_report(folder: str | Path, out: str | Path | None = None, backend: str
     paths["latency.md"], paths["latency.csv"] = out / "latency.md", out / "latency.csv"
     paths["latency.md"].write_text(latency_markdown(lat))
     write_csv(lat, paths["latency.csv"])
+    acc = accuracy_table(records, scenarios)
+    paths["accuracy.md"], paths["accuracy.csv"] = out / "accuracy.md", out / "accuracy.csv"
+    paths["accuracy.md"].write_text(accuracy_markdown(acc, records))
+    write_csv(acc, paths["accuracy.csv"], fieldnames=ACCURACY_COLUMNS)
     paths.update(fig5(records, scenarios, timeouts, out, backend=backend))
     return paths

@@ -13,24 +13,38 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from experiments.report import FIG5, PAPER_TABLE1, ReportError, write_report
-from experiments.trial import TRIAL_FIELDS
+from experiments.report import ACCURACY_COLUMNS, FIG5, PAPER_TABLE1, ReportError, write_report
+from experiments.trial import REQUIRED_FIELDS, TRIAL_FIELDS, accuracy_means
 from jaxrecon.algorithms import TIMING_KEYS
 
 COLLISION = {"step": 3, "motion": 0, "label": "grasp", "bodies": ["tool", "obj1"], "geoms": ["tool_cup", "obj1"],
              "depth_m": 0.004, "kind": "robot"}  # fmt: skip
 
 
-def record(instance, algorithm, seed, success, wall_s, actions, occluded, perception=(0.0, 0), reason="", hits=()):
-    """A trial record; motion planning takes 1 s in 1 call in every trial, perception ``(seconds, calls)``."""
+def record(instance, algorithm, seed, success, wall_s, actions, occluded, perception=(0.0, 0), reason="", hits=(),
+           accuracy=None):  # fmt: skip
+    """A trial record; motion planning takes 1 s in 1 call in every trial, perception ``(seconds, calls)``. Without
+    ``accuracy`` (per-object rows) it is an older sweep's record, without the accuracy fields."""
     timings = {k: 0.0 for k in TIMING_KEYS} | {"perception": perception[0], "motion_planning": 1.0}
     calls = {k: 0 for k in TIMING_KEYS} | {"perception": perception[1], "motion_planning": 1}
     r = {"instance": instance, "algorithm": algorithm, "seed": seed, "success": success, "n_objects": 5,
          "n_reconstructed": 5 if success else 3, "actions": actions, "wall_s": wall_s, "timings_s": timings,
          "calls": calls, "remaining_occluded_m3": occluded, "ground_truth_collisions": list(hits),
          "failure_reason": reason, "versions": {"python": "3.11"}}  # fmt: skip
+    if accuracy is None:
+        assert tuple(r) == REQUIRED_FIELDS
+        return r
+    versions = r.pop("versions")
+    r.update(accuracy=accuracy, **accuracy_means(accuracy), accuracy_error="", versions=versions)
     assert tuple(r) == TRIAL_FIELDS
     return r
+
+
+def obj(shape, iou, chamfer_m):
+    """One object's accuracy row (the fields the report reads)."""
+    return {"object": 0, "shape": shape, "mesh": "ycb:025_mug" if shape == "mesh" else None, "status": "revealed",
+            "iou": iou, "chamfer_m": chamfer_m, "accuracy_m": chamfer_m, "completeness_m": chamfer_m,
+            "volume_m3": 1e-4, "true_volume_m3": 1e-4}  # fmt: skip
 
 
 RECORDS = [
@@ -110,11 +124,65 @@ def test_fig5_box_plots_are_written(sweep_dir, tmp_path, backend):
     assert red.sum() > 50, "no red timeout line"
 
 
+def test_an_older_sweep_reports_that_no_record_carries_accuracy(sweep_dir, tmp_path):
+    paths = write_report(sweep_dir, tmp_path)
+    assert "No trial record carries accuracy" in paths["accuracy.md"].read_text()
+    assert "7 of 7" in paths["accuracy.md"].read_text()
+    with open(paths["accuracy.csv"]) as f:
+        assert list(csv.reader(f)) == [list(ACCURACY_COLUMNS)]
+
+
+def test_the_accuracy_table_means_iou_and_chamfer_per_scenario_algorithm_and_shape_class(tmp_path):
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    records = RECORDS + [  # the older records (no accuracy) beside new ones
+        record("5-1-4", "ours", 0, True, 90.0, 5, 0.0, accuracy=[obj("box", 0.8, 0.002), obj("cylinder", 0.6, 0.004),
+                                                                  obj("box", None, None)]),
+        record("5-1-5", "ours", 0, True, 95.0, 5, 0.0, accuracy=[obj("box", 0.7, None), obj("mesh", 0.5, 0.006)]),
+        record("5-1-4", "random", 0, False, 80.0, 2, 0.0, accuracy=[obj("box", 0.3, 0.010)]),
+        record("ycb-5-1", "ours", 0, True, 90.0, 5, 0.0, accuracy=[obj("mesh", 0.4, 0.008), obj("mesh", 0.6, 0.004)]),
+    ]  # fmt: skip
+    (folder / "trials.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    (folder / "sweep.json").write_text(json.dumps({"scenarios": {"ycb-5-1": "ycb-5"}}))
+    assert records[-4]["mean_iou"] == pytest.approx(0.7) and records[-4]["mean_chamfer_m"] == pytest.approx(0.003)
+    paths = write_report(folder, tmp_path / "report")
+    with open(paths["accuracy.csv"]) as f:
+        rows = list(csv.DictReader(f))
+    table = {(r["algorithm"], r["scenario"], r["shape_class"]): r for r in rows}
+    assert list(table) == [("random", "5-1", "box/cylinder"), ("ours", "5-1", "box/cylinder"), ("ours", "5-1", "mesh"),
+                           ("ours", "ycb-5", "mesh")]  # fmt: skip
+    expected = {  # (trials, objects, mean IoU, objects with surface, mean Chamfer mm)
+        ("ours", "5-1", "box/cylinder"): (2, 3, (0.8 + 0.6 + 0.7) / 3, 2, 3.0),
+        ("ours", "5-1", "mesh"): (1, 1, 0.5, 1, 6.0),
+        ("ours", "ycb-5", "mesh"): (1, 2, 0.5, 2, 6.0),
+        ("random", "5-1", "box/cylinder"): (1, 1, 0.3, 1, 10.0),
+    }
+    for key, (trials, n, iou, n_surface, chamfer_mm) in expected.items():
+        row = table[key]
+        assert (int(row["trials"]), int(row["objects"]), int(row["objects_with_surface"])) == (trials, n, n_surface)
+        assert float(row["mean_iou"]) == pytest.approx(iou, abs=1e-4)
+        assert float(row["mean_chamfer_mm"]) == pytest.approx(chamfer_mm, abs=1e-3)
+    md = paths["accuracy.md"].read_text()
+    assert "| ours | 5-1 | box/cylinder | 2 | 3 | 0.700 | 2 | 3.00 |" in md
+    assert "| ours | ycb-5 | mesh | 1 | 2 | 0.500 | 2 | 6.00 |" in md
+    assert "7 of 11" in md  # the older records carry none
+    table1 = {(r["algorithm"], r["scenario"]): r for r in csv.DictReader(open(paths["table1.csv"]))}
+    assert int(table1[("ours", "5-1")]["trials"]) == 5  # the other tables count every record
+
+
 def test_report_command_writes_into_the_sweep_folder_and_names_a_missing_one(sweep_dir, tmp_path):
     command = [sys.executable, "-m", "experiments", "report"]
     result = subprocess.run([*command, str(sweep_dir)], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    for name in ("table1.md", "table1.csv", "latency.md", "latency.csv", "fig5_time.png"):
+    for name in (
+        "table1.md",
+        "table1.csv",
+        "latency.md",
+        "latency.csv",
+        "fig5_time.png",
+        "accuracy.md",
+        "accuracy.csv",
+    ):
         assert (sweep_dir / name).is_file()
     result = subprocess.run([*command, str(tmp_path / "nowhere")], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "nowhere" in result.stderr
