@@ -5,9 +5,11 @@ final pose (``world.truth.object_poses()``):
 
 * **voxel IoU** (:func:`voxel_iou`): on a :data:`LATTICE_M` lattice of world points (anchored at the world's
   origin) over the union of the true object's axis-aligned bounds and its model's, the intersection over union of
-  the true occupancy (:func:`sims.geometry.points_inside`: a mesh's collision hull) and the model's plausible
-  volume (:func:`jaxrecon.perception.volumes.plausible_volumes`: a point is in it when the 6 mm grid voxel that
-  holds it, through ``inv(T_world_grid)``, is);
+  the true occupancy (:func:`sims.geometry.model_points_inside`: a mesh's own solid, not its hull) and the model's.
+  ``iou`` takes the reconstruction as the TSDF's inside (:func:`tsdf_occupancy`: where the eight voxels around a
+  point were all observed, the trilinear TSDF below zero; elsewhere the plausible volume); ``iou_volume`` takes the
+  plausible volume alone (:func:`jaxrecon.perception.volumes.plausible_volumes`, the planner's conservative model:
+  a point is in it when the 6 mm grid voxel that holds it, through ``inv(T_world_grid)``, is);
 * **Chamfer distance** (:func:`chamfer`) between the model's TSDF surface (:func:`zero_crossings`: the vertex set
   marching cubes would give, mapped to the world) and the true surface (:func:`sims.geometry.surface_points`
   at :data:`SURFACE_SPACING_M`: a mesh's own visual surface): ``accuracy_m`` is the mean distance from a TSDF
@@ -30,15 +32,15 @@ from scipy.spatial import cKDTree
 from experiments.reconstruction import STATUS_NAMES, true_volume_m3
 from jaxrecon.perception import order, volumes
 from jaxrecon.perception.grid import VoxelGrid
-from sims.geometry import points_inside, surface_points
+from sims.geometry import model_points_inside, surface_points
 
 #: Spacing of the IoU's lattice of world points, metres.
 LATTICE_M = 0.005
 #: Spacing of the samples of the true surface, metres.
 SURFACE_SPACING_M = 0.002
 #: The keys of one object's accuracy record, in order.
-ACCURACY_KEYS = ("object", "shape", "mesh", "status", "iou", "chamfer_m", "accuracy_m", "completeness_m",
-                 "volume_m3", "true_volume_m3")  # fmt: skip
+ACCURACY_KEYS = ("object", "shape", "mesh", "status", "iou", "iou_volume", "chamfer_m", "accuracy_m",
+                 "completeness_m", "volume_m3", "true_volume_m3")  # fmt: skip
 
 
 class AccuracyError(ValueError):
@@ -109,18 +111,58 @@ def in_mask(points_world: np.ndarray, mask: np.ndarray, grid: VoxelGrid, T_world
     return out
 
 
+def tsdf_occupancy(
+    points_world: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, mask: np.ndarray, grid: VoxelGrid, T_world_grid
+) -> np.ndarray:
+    """(N,) bool: the reconstruction's inside at world points (N, 3): where the eight grid voxel centres around a
+    point (its trilinear cell) were all observed (``weight > 0``), the trilinear interpolation of ``tsdf`` is
+    below zero (the zero level set's inside, to sub-voxel precision); elsewhere (next to never-observed voxels,
+    off the grid's centres) the voxel holding it is in ``mask`` (X, Y, Z), the plausible volume."""
+    T = np.asarray(T_world_grid, np.float64)
+    local = (np.asarray(points_world, np.float64) - T[:3, 3]) @ T[:3, :3]
+    u = (local - np.asarray(grid.origin_m)) / grid.voxel_m - 0.5  # in voxel-centre units
+    base = np.floor(u).astype(np.int64)
+    frac = u - base
+    shape = np.asarray(grid.shape)
+    d, seen = np.asarray(tsdf, np.float64), np.asarray(weight) > 0
+    inside_cell = np.all((base >= 0) & (base + 1 < shape), axis=1)
+    value = np.zeros(len(u))
+    observed = inside_cell.copy()
+    b = np.clip(base, 0, shape - 2)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                idx = (b[:, 0] + dx, b[:, 1] + dy, b[:, 2] + dz)
+                w = np.where(dx, frac[:, 0], 1 - frac[:, 0]) * np.where(dy, frac[:, 1], 1 - frac[:, 1])
+                w = w * np.where(dz, frac[:, 2], 1 - frac[:, 2])
+                value += w * d[idx]
+                observed &= seen[idx]
+    return np.where(observed, value < 0, in_mask(points_world, mask, grid, T_world_grid))
+
+
 def voxel_iou(
-    obj, T_world_obj: np.ndarray, mask: np.ndarray, grid: VoxelGrid, T_world_grid: np.ndarray, step_m: float = LATTICE_M
+    obj,
+    T_world_obj: np.ndarray,
+    mask: np.ndarray,
+    grid: VoxelGrid,
+    T_world_grid: np.ndarray,
+    step_m: float = LATTICE_M,
+    tsdf: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
 ) -> float:
     """IoU of the true object ``obj`` at ``T_world_obj`` (4, 4) and the grid mask (X, Y, Z) on ``grid`` posed by
-    ``T_world_grid`` (4, 4), counted on the ``step_m`` :func:`lattice` over the union of their bounds; in [0, 1]."""
+    ``T_world_grid`` (4, 4), counted on the ``step_m`` :func:`lattice` over the union of their bounds; in [0, 1].
+    With ``tsdf`` and ``weight`` (X, Y, Z), the model is :func:`tsdf_occupancy` (the mask where unobserved)."""
     lo, hi = object_bounds(obj, T_world_obj)
     box = mask_bounds(mask, grid, T_world_grid)
     if box is not None:
         lo, hi = np.minimum(lo, box[0]), np.maximum(hi, box[1])
     p = lattice(lo, hi, step_m)
-    truth = points_inside(obj, T_world_obj, p)
-    model = in_mask(p, mask, grid, T_world_grid)
+    truth = model_points_inside(obj, T_world_obj, p)
+    if tsdf is None:
+        model = in_mask(p, mask, grid, T_world_grid)
+    else:
+        model = tsdf_occupancy(p, tsdf, weight, mask, grid, T_world_grid)
     union = np.count_nonzero(truth | model)
     return float(np.count_nonzero(truth & model)) / union if union else 0.0
 
@@ -171,11 +213,7 @@ def chamfer(model_points: np.ndarray, true_points: np.ndarray) -> dict[str, floa
 
 
 def object_true_volume_m3(obj) -> float:
-    """The true object's volume, m^3 (a mesh's: its collision hull's, the ground truth's occupancy)."""
-    if obj.shape == "mesh":
-        from scipy.spatial import ConvexHull
-
-        return float(ConvexHull(obj.mesh_shape().hull_vertices).volume)
+    """The true object's volume, m^3 (a mesh's: its model's own solid, as the IoU's truth)."""
     return float(true_volume_m3(obj))
 
 
@@ -196,8 +234,8 @@ def object_accuracy(belief, world) -> list[dict]:
     Returns:
       One dict per object of ``world.instance`` (:data:`ACCURACY_KEYS`): ``object`` (index), ``shape``, ``mesh``
       (its reference or None), ``status`` (a name of ``experiments.reconstruction.STATUS_NAMES``; None: no slot),
-      ``iou``, ``chamfer_m``, ``accuracy_m``, ``completeness_m`` (metres; None: no TSDF surface), ``volume_m3``
-      (the plausible volume's) and ``true_volume_m3``.
+      ``iou``, ``iou_volume``, ``chamfer_m``, ``accuracy_m``, ``completeness_m`` (metres; None: no TSDF surface),
+      ``volume_m3`` (the plausible volume's) and ``true_volume_m3``.
     """
     objects = world.instance.objects
     poses = world.truth.object_poses()
@@ -220,7 +258,10 @@ def object_accuracy(belief, world) -> list[dict]:
             continue
         row["status"] = STATUS_NAMES.get(int(codes[i]), str(int(codes[i])))
         row["volume_m3"] = _rounded(np.count_nonzero(masks[i]) * grid.voxel_volume_m3, 9)
-        row["iou"] = _rounded(voxel_iou(obj, poses[i], masks[i], grid, T_world_grid[i]), 4)
+        row["iou"] = _rounded(
+            voxel_iou(obj, poses[i], masks[i], grid, T_world_grid[i], tsdf=tsdf[i], weight=weight[i]), 4
+        )
+        row["iou_volume"] = _rounded(voxel_iou(obj, poses[i], masks[i], grid, T_world_grid[i]), 4)
         vertices = _transform(T_world_grid[i], zero_crossings(tsdf[i], weight[i], grid))
         distances = chamfer(vertices, surface_points(obj, poses[i], SURFACE_SPACING_M))
         if distances is not None:

@@ -64,12 +64,12 @@ def object_models(belief) -> list[dict]:
 
 
 def true_volume_m3(obj) -> float | None:
-    """The volume of an object spec, m^3 (a mesh's is its collision hull's)."""
+    """The volume of an object spec, m^3 (a mesh's is its model's own solid's, :meth:`MeshShape.solid_volume_m3`)."""
     if obj.shape == "box":
         return float(np.prod(obj.size))
     if obj.shape == "cylinder":
         return math.pi * obj.radius**2 * obj.height
-    return obj.mesh_shape().volume_m3
+    return obj.mesh_shape().solid_volume_m3
 
 
 def footprint(obj, n: int = 48) -> np.ndarray | None:

@@ -51,8 +51,8 @@ FIG5 = (
 #: The accuracy table's shape classes, by object shape.
 SHAPE_CLASSES = {"box": "box/cylinder", "cylinder": "box/cylinder", "mesh": "mesh"}
 #: The accuracy table's columns (also the CSV's header when no record carries accuracy).
-ACCURACY_COLUMNS = ("algorithm", "scenario", "shape_class", "trials", "objects", "mean_iou", "objects_with_surface",
-                    "mean_chamfer_mm")  # fmt: skip
+ACCURACY_COLUMNS = ("algorithm", "scenario", "shape_class", "trials", "objects", "mean_iou", "mean_iou_volume",
+                    "objects_with_surface", "mean_chamfer_mm")  # fmt: skip
 
 
 class ReportError(ValueError):
@@ -241,12 +241,14 @@ def latency_markdown(rows: list[dict]) -> str:
 
 
 def accuracy_table(records: list[dict], scenarios: dict[str, str]) -> list[dict]:
-    """Rows ``{algorithm, scenario, shape_class, trials, objects, mean_iou, objects_with_surface, mean_chamfer_mm}``
+    """Rows ``{algorithm, scenario, shape_class, trials, objects, mean_iou, mean_iou_volume, objects_with_surface,
+    mean_chamfer_mm}``
     per algorithm x scenario x shape class (:data:`SHAPE_CLASSES`) present, in the paper's order: the means over
     every object of that class in the records that carry ``accuracy`` (a list; records without one are skipped),
-    of its ``iou`` (``objects``: those with a model) and of its ``chamfer_m`` in mm (``objects_with_surface``).
+    of its ``iou`` and ``iou_volume`` (``objects``: those with a model) and of its ``chamfer_m`` in mm
+    (``objects_with_surface``).
     ``trials``: the records with an object of the class. Means are None when no object has a value."""
-    groups = defaultdict(lambda: {"trials": 0, "iou": [], "chamfer_mm": []})
+    groups = defaultdict(lambda: {"trials": 0, "iou": [], "iou_volume": [], "chamfer_mm": []})
     for r in records:
         if not isinstance(r.get("accuracy"), list):
             continue
@@ -259,6 +261,8 @@ def accuracy_table(records: list[dict], scenarios: dict[str, str]) -> list[dict]
                 g["trials"] += 1
             if obj.get("iou") is not None:
                 g["iou"].append(float(obj["iou"]))
+            if obj.get("iou_volume") is not None:
+                g["iou_volume"].append(float(obj["iou_volume"]))
             if obj.get("chamfer_m") is not None:
                 g["chamfer_mm"].append(1e3 * float(obj["chamfer_m"]))
     rows = []
@@ -279,6 +283,7 @@ def accuracy_table(records: list[dict], scenarios: dict[str, str]) -> list[dict]
                         "trials": g["trials"],
                         "objects": len(g["iou"]),
                         "mean_iou": round(float(np.mean(g["iou"])), 4) if g["iou"] else None,
+                        "mean_iou_volume": round(float(np.mean(g["iou_volume"])), 4) if g["iou_volume"] else None,
                         "objects_with_surface": len(g["chamfer_mm"]),
                         "mean_chamfer_mm": round(float(np.mean(g["chamfer_mm"])), 3) if g["chamfer_mm"] else None,
                     }
@@ -292,8 +297,10 @@ def accuracy_markdown(rows: list[dict], records: list[dict]) -> str:
     lines = [
         "# Reconstruction accuracy",
         "",
-        "Each object's model at the end of its trial against the true object at its final pose: the voxel IoU of",
-        "its plausible volume (5 mm lattice) and the Chamfer distance of its TSDF surface to the true surface (mm).",
+        "Each object's model at the end of its trial against the true object at its final pose (a mesh: its model's",
+        "own solid): the voxel IoU (5 mm lattice) of the TSDF's inside (the plausible volume where never observed)",
+        "and, beside it, of the plausible volume alone (the planner's conservative model), and the Chamfer distance",
+        "of its TSDF surface to the true surface (mm).",
         "Means over the objects of every trial that carries accuracy (IoU: objects with a model; Chamfer: objects",
         f"with a TSDF surface). Trials without accuracy (killed, or recorded before it existed): {without} of "
         f"{len(records)}.",
@@ -305,12 +312,13 @@ def accuracy_markdown(rows: list[dict], records: list[dict]) -> str:
     def num(v, fmt):
         return "—" if v is None else format(v, fmt)
 
-    lines += ["| algorithm | scenario | shapes | trials | objects | mean IoU | objects with surface | "
-              "mean Chamfer (mm) |", "|---|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    lines += ["| algorithm | scenario | shapes | trials | objects | mean IoU | mean IoU (volume) | "
+              "objects with surface | mean Chamfer (mm) |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for r in rows:
         lines.append(
             f"| {r['algorithm']} | {r['scenario']} | {r['shape_class']} | {r['trials']} | {r['objects']} | "
-            f"{num(r['mean_iou'], '.3f')} | {r['objects_with_surface']} | {num(r['mean_chamfer_mm'], '.2f')} |"
+            f"{num(r['mean_iou'], '.3f')} | {num(r['mean_iou_volume'], '.3f')} | {r['objects_with_surface']} | "
+            f"{num(r['mean_chamfer_mm'], '.2f')} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -69,6 +69,17 @@ def _cylinder_surface(radius: float, height: float, spacing_m: float) -> np.ndar
     return np.concatenate([side, *caps])
 
 
+def model_points_inside(obj: ObjectSpec, T_world_obj: np.ndarray, points_world: np.ndarray) -> np.ndarray:
+    """Whether each point lies inside the object itself, (...,) bool: :func:`points_inside` for boxes and
+    cylinders; for a mesh, its model's own solid (:meth:`sims.meshes.MeshShape.solid_contains`, what the camera
+    sees: a mug's inside is outside it) rather than its collision hull."""
+    if obj.shape != "mesh":
+        return points_inside(obj, T_world_obj, points_world)
+    T = np.asarray(T_world_obj, dtype=np.float64)
+    local = (np.asarray(points_world, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
+    return obj.mesh_shape().solid_contains(local)
+
+
 def surface_points(obj: ObjectSpec, T_world_obj: np.ndarray, spacing_m: float = 0.002) -> np.ndarray:
     """Points on the object's surface, about one per ``spacing_m``^2 of its area, spread evenly over it.
 

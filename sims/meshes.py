@@ -129,6 +129,11 @@ class MeshShape:
         idx = np.clip(idx, 0, np.asarray(occ.shape) - 1)
         return ok & occ[idx[..., 0], idx[..., 1], idx[..., 2]]
 
+    @property
+    def solid_volume_m3(self) -> float:
+        """The volume of the model's own solid (:meth:`solid_contains`), m^3."""
+        return float(np.count_nonzero(_solid(self.ref)[1])) * SOLID_VOXEL_M**3
+
     def surface_samples(self, spacing_m: float, seed: int = 0) -> np.ndarray:
         """(N, 3) points on the model's own surface, area-weighted, about one per ``spacing_m``^2, object frame."""
         tri = self.vertices[self.faces]

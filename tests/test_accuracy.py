@@ -20,6 +20,7 @@ from experiments.accuracy import (
     lattice,
     mask_bounds,
     object_accuracy,
+    tsdf_occupancy,
     voxel_iou,
     zero_crossings,
 )
@@ -136,6 +137,32 @@ def test_voxel_iou_of_the_truth_itself_is_one_and_of_a_shifted_copy_known():
     assert np.all(centres[mask] >= lo) and np.all(centres[mask] <= hi)
     assert np.array_equal(in_mask(centres.reshape(-1, 3), mask, GRID, T_world_grid), mask.ravel())
     assert mask_bounds(np.zeros(GRID.shape, bool), GRID, T_world_grid) is None
+
+
+def test_the_tsdf_inside_resolves_a_surface_between_voxel_centres_and_falls_back_to_the_mask_where_unseen():
+    """A cylinder's truncated signed distance on the 6 mm grid, all observed: the trilinear inside's IoU with the
+    cylinder is above 0.95 and above its centre-sampled voxel mask's; with the upper half never observed
+    (weight 0) the inside there is the mask's (an all-True mask: the whole upper half of the lattice inside)."""
+    obj = ObjectSpec("cylinder", (0, 0, 0), radius=0.031, height=0.083)
+    T_world_grid = pose(0.3, [0.2, -0.1, 0.1])
+    T_world_obj = pose(0.3, [0.2013, -0.0987, 0.1021])  # off the voxel centres
+    centres = GRID.centres_np() @ T_world_grid[:3, :3].T + T_world_grid[:3, 3]
+    local = (centres - T_world_obj[:3, 3]) @ T_world_obj[:3, :3]
+    sdf = np.maximum(np.hypot(local[..., 0], local[..., 1]) - obj.radius, np.abs(local[..., 2]) - obj.height / 2)
+    tsdf = np.clip(sdf / 0.006, -1.0, 1.0)
+    seen = np.ones(GRID.shape)
+    mask = points_inside(obj, T_world_obj, centres)
+    refined = voxel_iou(obj, T_world_obj, mask, GRID, T_world_grid, tsdf=tsdf, weight=seen)
+    plain = voxel_iou(obj, T_world_obj, mask, GRID, T_world_grid)
+    assert refined > 0.95 and refined > plain + 0.02, (refined, plain)
+    p = lattice(*[b + d for b, d in zip(mask_bounds(mask, GRID, T_world_grid), (-0.01, 0.01))])
+    upper = np.zeros(GRID.shape, bool)
+    upper[:, :, 20:] = True
+    got = tsdf_occupancy(p, tsdf, np.where(upper, 0.0, 1.0), np.ones(GRID.shape, bool), GRID, T_world_grid)
+    z_grid = ((p - T_world_grid[:3, 3]) @ T_world_grid[:3, :3])[:, 2]
+    assert np.all(got[z_grid > 0.003])  # next to an unseen voxel: the (all-True) mask
+    low = z_grid < -0.006
+    assert np.array_equal(got[low], tsdf_occupancy(p, tsdf, seen, mask, GRID, T_world_grid)[low])
 
 
 def test_the_lattice_is_anchored_at_the_worlds_origin():

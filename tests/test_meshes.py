@@ -150,7 +150,7 @@ def test_a_mesh_world_renders_the_model_and_collides_with_its_hull(paper):
         w.close()
 
 
-def test_the_reconstruction_picture_outlines_a_mesh_by_its_hull():
+def test_the_reconstruction_picture_outlines_a_mesh_by_its_hull_and_gives_its_solids_volume():
     from scipy.spatial import ConvexHull
 
     from experiments.reconstruction import footprint, true_volume_m3
@@ -159,7 +159,9 @@ def test_the_reconstruction_picture_outlines_a_mesh_by_its_hull():
     ring = footprint(obj)
     np.testing.assert_allclose(ring[0], ring[-1])
     np.testing.assert_allclose(ring[:-1], footprint_polygon(obj))
-    assert true_volume_m3(obj) == pytest.approx(ConvexHull(obj.mesh_shape().hull_vertices).volume)
+    hull = ConvexHull(obj.mesh_shape().hull_vertices).volume
+    # The model's own solid: the mug's inside is not in it.
+    assert true_volume_m3(obj) == pytest.approx(obj.mesh_shape().solid_volume_m3) and true_volume_m3(obj) < 0.5 * hull
 
 
 def _winding_number(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -41,9 +41,10 @@ def record(instance, algorithm, seed, success, wall_s, actions, occluded, percep
 
 
 def obj(shape, iou, chamfer_m):
-    """One object's accuracy row (the fields the report reads)."""
+    """One object's accuracy row (the fields the report reads); its plausible volume's IoU is ``iou - 0.1``."""
     return {"object": 0, "shape": shape, "mesh": "ycb:025_mug" if shape == "mesh" else None, "status": "revealed",
-            "iou": iou, "chamfer_m": chamfer_m, "accuracy_m": chamfer_m, "completeness_m": chamfer_m,
+            "iou": iou, "iou_volume": None if iou is None else iou - 0.1, "chamfer_m": chamfer_m,
+            "accuracy_m": chamfer_m, "completeness_m": chamfer_m,
             "volume_m3": 1e-4, "true_volume_m3": 1e-4}  # fmt: skip
 
 
@@ -161,10 +162,11 @@ def test_the_accuracy_table_means_iou_and_chamfer_per_scenario_algorithm_and_sha
         row = table[key]
         assert (int(row["trials"]), int(row["objects"]), int(row["objects_with_surface"])) == (trials, n, n_surface)
         assert float(row["mean_iou"]) == pytest.approx(iou, abs=1e-4)
+        assert float(row["mean_iou_volume"]) == pytest.approx(iou - 0.1, abs=1e-4)
         assert float(row["mean_chamfer_mm"]) == pytest.approx(chamfer_mm, abs=1e-3)
     md = paths["accuracy.md"].read_text()
-    assert "| ours | 5-1 | box/cylinder | 2 | 3 | 0.700 | 2 | 3.00 |" in md
-    assert "| ours | ycb-5 | mesh | 1 | 2 | 0.500 | 2 | 6.00 |" in md
+    assert "| ours | 5-1 | box/cylinder | 2 | 3 | 0.700 | 0.600 | 2 | 3.00 |" in md
+    assert "| ours | ycb-5 | mesh | 1 | 2 | 0.500 | 0.400 | 2 | 6.00 |" in md
     assert "7 of 11" in md  # the older records carry none
     table1 = {(r["algorithm"], r["scenario"]): r for r in csv.DictReader(open(paths["table1.csv"]))}
     assert int(table1[("ours", "5-1")]["trials"]) == 5  # the other tables count every record
