@@ -316,32 +316,23 @@ def footprint_distance(a: ObjectSpec, b: ObjectSpec) -> float:
 
 def _polygon_distance(P: np.ndarray, Q: np.ndarray) -> float:
     """Signed distance between two convex polygons (N, 2): separation, or minus overlap depth."""
-    # Overlap test and depth by separating axes.
-    depth = math.inf
-    for poly in (P, Q):
-        for i in range(len(poly)):
-            edge = poly[(i + 1) % len(poly)] - poly[i]
-            n = np.array([edge[1], -edge[0]])
-            n = n / np.linalg.norm(n)
-            pp, qq = P @ n, Q @ n
-            overlap = min(pp.max(), qq.max()) - max(pp.min(), qq.min())
-            if overlap <= 0:
-                depth = None
-                break
-            depth = min(depth, overlap)
-        if depth is None:
-            break
-    if depth is not None:
-        return -float(depth)
-    # Separated: the smallest vertex-to-segment distance.
+    # Overlap test and depth by separating axes: the edge normals of both polygons.
+    edges = np.concatenate([np.roll(P, -1, axis=0) - P, np.roll(Q, -1, axis=0) - Q])
+    lengths = np.linalg.norm(edges, axis=1)
+    keep = lengths > 0
+    normals = np.stack([edges[keep, 1], -edges[keep, 0]], axis=1) / lengths[keep, None]
+    pp, qq = P @ normals.T, Q @ normals.T
+    overlap = np.minimum(pp.max(0), qq.max(0)) - np.maximum(pp.min(0), qq.min(0))
+    if np.all(overlap > 0):
+        return -float(overlap.min())
+    # Separated: the smallest vertex-to-segment distance, both ways.
     best = math.inf
     for A, B in ((P, Q), (Q, P)):
-        for v in A:
-            for i in range(len(B)):
-                s0, s1 = B[i], B[(i + 1) % len(B)]
-                e = s1 - s0
-                t = np.clip(np.dot(v - s0, e) / np.dot(e, e), 0.0, 1.0)
-                best = min(best, float(np.linalg.norm(v - (s0 + t * e))))
+        s0, e = B, np.roll(B, -1, axis=0) - B
+        ee = np.maximum(np.einsum("ij,ij->i", e, e), 1e-300)
+        rel = A[:, None, :] - s0[None, :, :]
+        t = np.clip(np.einsum("abk,bk->ab", rel, e) / ee[None, :], 0.0, 1.0)
+        best = min(best, float(np.min(np.linalg.norm(rel - t[..., None] * e[None, :, :], axis=2))))
     return best
 
 

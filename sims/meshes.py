@@ -105,10 +105,17 @@ class MeshShape:
         return float(self.extents[2])
 
     def footprint(self) -> np.ndarray:
-        """(k, 2) counter-clockwise convex polygon of the hull's top-down projection, object frame, metres."""
+        """(k, 2) counter-clockwise convex polygon of the hull's top-down projection, object frame, metres (read-only,
+        computed once)."""
+        return self._footprint
+
+    @functools.cached_property
+    def _footprint(self) -> np.ndarray:
         from jaxrecon.polygons import convex_hull_2d
 
-        return convex_hull_2d(self.hull_vertices[:, :2])
+        fp = np.asarray(convex_hull_2d(self.hull_vertices[:, :2]), np.float64)
+        fp.setflags(write=False)
+        return fp
 
     def contains(self, points: np.ndarray, pad_m: float = 0.0) -> np.ndarray:
         """(...,) bool: the object-frame points lie inside the hull grown by ``pad_m`` (negative shrinks it)."""
