@@ -126,7 +126,10 @@ class TrialsFile:
 
 
 def scenario_of(instance) -> str:
-    """``"n-k"``, or ``"ycb-n"`` for an instance of YCB meshes (Table 1's columns)."""
+    """The instance's named scenario (its file's ``"scenario"``, e.g. ``"ycb-5"``); else ``"ycb-n"`` for an instance
+    of YCB meshes, else ``"n-k"`` (Table 1's columns)."""
+    if instance.scenario_name:
+        return instance.scenario_name
     if instance.objects and all(o.shape == "mesh" and str(o.mesh).startswith("ycb:") for o in instance.objects):
         return f"ycb-{instance.n_objects}"
     return instance.scenario

@@ -1,9 +1,11 @@
 """Benchmark instances: loading, validation and writing of ``shelf-instances/1`` files.
 
 An instance file holds the shelf, the camera, the per-scenario timeouts and a list of
-instances, each a list of upright boxes and cylinders in the shelf frame (metres, radians):
-``{"shape": "box", "size": [x, y, z]}`` or ``{"shape": "cylinder", "radius": r, "height": h}``,
-each with ``position`` (the bounding-box centre) and ``yaw`` (about +z).
+instances, each a list of upright boxes, cylinders and meshes in the shelf frame (metres, radians):
+``{"shape": "box", "size": [x, y, z]}``, ``{"shape": "cylinder", "radius": r, "height": h}`` or
+``{"shape": "mesh", "mesh": "ycb:NAME"}``, each with ``position`` (the bounding-box centre) and ``yaw`` (about +z).
+An instance's scenario (the key of its timeout) is ``"n-k"`` from its ``n_objects`` and ``level``, unless it names
+one in its optional ``"scenario"`` field (such as ``"ycb-5"``).
 Bad input raises :class:`InstanceError`, which names the instance, the object index and the field.
 """
 
@@ -12,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -106,23 +109,35 @@ class ObjectSpec:
         return d
 
 
+#: What a named scenario may look like: a letter or digit, then letters, digits, ``.``, ``_`` or ``-`` (no commas or
+#: spaces, which separate ``--select`` lists).
+SCENARIO_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+
+
 @dataclasses.dataclass(frozen=True)
 class Instance:
-    """One scene: a name, a scenario (``n_objects``, ``level``) and its objects."""
+    """One scene: a name, a scenario (``n_objects``, ``level``, or a named one) and its objects.
+
+    Attributes:
+      scenario_name: the instance file's ``"scenario"`` (e.g. ``"ycb-5"``), or None for ``"n-k"``.
+    """
 
     name: str
     n_objects: int
     level: int
     objects: tuple[ObjectSpec, ...]
     extra: dict = dataclasses.field(default_factory=dict, compare=False)
+    scenario_name: str | None = None
 
     @property
     def scenario(self) -> str:
-        """``"n-k"``: n objects at difficulty level k."""
-        return f"{self.n_objects}-{self.level}"
+        """The named scenario if there is one, else ``"n-k"``: n objects at difficulty level k."""
+        return self.scenario_name or f"{self.n_objects}-{self.level}"
 
     def to_json(self) -> dict[str, Any]:
         d = {"name": self.name, "n_objects": self.n_objects, "level": self.level}
+        if self.scenario_name is not None:
+            d["scenario"] = self.scenario_name
         d.update(self.extra)
         d["objects"] = [o.to_json() for o in self.objects]
         return d
@@ -185,7 +200,8 @@ class InstanceSet:
         raise KeyError(f"no instance named {name!r} (have {len(self.instances)}: {self.names()[:5]}...)")
 
     def timeout_for(self, instance: Instance) -> float:
-        """The trial timeout of an instance's scenario, seconds (``"n-k"`` first, then ``"n"``)."""
+        """The trial timeout of an instance's scenario, seconds (its scenario, ``"n-k"`` or named, first, then
+        ``"n"``)."""
         for key in (instance.scenario, str(instance.n_objects)):
             if key in self.timeouts_s:
                 return float(self.timeouts_s[key])
@@ -422,8 +438,15 @@ def parse_instance(d: Any, *, index: int, shelf: ShelfSpec) -> Instance:
     level = d.get("level", 0)
     if isinstance(level, bool) or not isinstance(level, int):
         raise InstanceError(f"expected an integer level, got {level!r}", **at, field="level")
-    extra = {k: v for k, v in d.items() if k not in ("name", "n_objects", "level", "objects")}
-    instance = Instance(name=name, n_objects=n, level=level, objects=objects, extra=extra)
+    scenario = d.get("scenario")
+    if scenario is not None and not (isinstance(scenario, str) and SCENARIO_PATTERN.fullmatch(scenario)):
+        raise InstanceError(
+            f"expected a scenario name of letters, digits, '.', '_' or '-' (such as 'ycb-5'), got {scenario!r}",
+            **at,
+            field="scenario",
+        )
+    extra = {k: v for k, v in d.items() if k not in ("name", "n_objects", "level", "scenario", "objects")}
+    instance = Instance(name=name, n_objects=n, level=level, objects=objects, extra=extra, scenario_name=scenario)
     check_scene(instance, shelf)
     return instance
 
@@ -517,7 +540,7 @@ def with_instances(base: InstanceSet, instances: Iterable[Instance]) -> Instance
 
 
 def select(instances: InstanceSet, names: Sequence[str]) -> InstanceSet:
-    """The named instances, or whole scenarios (``"5-1"``), in the given order."""
+    """The named instances, or whole scenarios (``"5-1"``, ``"ycb-5"``), in the given order."""
     chosen = []
     for key in names:
         hits = [i for i in instances if i.name == key or i.scenario == key]

@@ -326,6 +326,31 @@ def test_duplicate_names(paper_doc, tmp_path):
     _assert_names(_load_error(tmp_path, doc), None, None, "name", "duplicate", "5-1-1")
 
 
+def test_a_named_scenario_is_kept_written_and_keys_the_timeout(paper_doc, tmp_path):
+    doc = copy.deepcopy(paper_doc)
+    doc["instances"][0]["scenario"] = "ycb-5"
+    doc["timeouts_s"]["ycb-5"] = 123
+    loaded = load_instances(_write(tmp_path, doc, "named.json"))
+    first, second = loaded.instances[:2]
+    assert (first.scenario, first.scenario_name, second.scenario, second.scenario_name) == (
+        "ycb-5",
+        "ycb-5",
+        "5-1",
+        None,
+    )
+    assert "scenario" not in first.extra and loaded.timeout_for(first) == 123 and loaded.timeout_for(second) == 250
+    assert first.to_json()["scenario"] == "ycb-5" and "scenario" not in second.to_json()
+    path = tmp_path / "again.json"
+    save_instances(loaded, path)
+    assert load_instances(path).instances[0].scenario == "ycb-5"
+    for bad in ("ycb 5", "a,b", "", 5, None):
+        doc["instances"][0]["scenario"] = bad
+        if bad is None:
+            assert load_instances(_write(tmp_path, doc)).instances[0].scenario == "5-1"
+            continue
+        _assert_names(_load_error(tmp_path, doc), "5-1-1", None, "scenario", "scenario name")
+
+
 # ----------------------------------------------------------------------------- object_distance oracle
 
 
