@@ -1,7 +1,8 @@
 """Occlusion geometry of upright objects seen from a pinhole camera, without rendering.
 
 A sufficient test that one object hides another completely (:func:`occludes`), from convex
-image outlines of boxes (exact) and cylinders (inscribed or circumscribed rim polygons).
+image outlines of boxes (exact) and cylinders (inscribed or circumscribed rim polygons). A mesh has an outer outline
+only (its collision hull's vertices): the image of a non-convex model may have dents and holes inside its hull's.
 """
 
 from __future__ import annotations
@@ -25,9 +26,16 @@ def _object_points(obj: ObjectSpec, outer: bool) -> np.ndarray:
     """(k, 3) points whose convex hull approximates the object, in the shelf frame, metres.
 
     Boxes: the 8 corners (exact). Cylinders: regular polygons at both rims, inscribed
-    (``outer=False``, hull inside the cylinder) or circumscribed (``outer=True``, hull around it).
+    (``outer=False``, hull inside the cylinder) or circumscribed (``outer=True``, hull around it). Meshes: the
+    collision hull's vertices (``outer=True`` only; ValueError for ``outer=False``).
     """
     p = np.asarray(obj.position, dtype=float)
+    if obj.shape == "mesh":
+        if not outer:
+            raise ValueError(f"a mesh ({obj.mesh}) has no inner outline: its image may have holes inside its hull's")
+        c, s = math.cos(obj.yaw), math.sin(obj.yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return obj.mesh_shape().hull_vertices @ R.T + p
     h = obj.half_height
     if obj.shape == "box":
         hx, hy = obj.size[0] / 2, obj.size[1] / 2
@@ -46,7 +54,8 @@ def image_outline(obj: ObjectSpec, camera: CameraSpec, *, outer: bool) -> np.nda
     """Convex outline (k, 2) of an object's image, counter-clockwise, in normalised image
     coordinates (tangent of the angle off the optical axis, right and up).
 
-    ``outer=True`` gives an outline that contains the true one, ``outer=False`` one inside it.
+    ``outer=True`` gives an outline that contains the true one, ``outer=False`` one inside it (boxes and cylinders
+    only).
     """
     right, up, forward = camera_axes(camera)
     rel = _object_points(obj, outer) - np.asarray(camera.position, dtype=float)
@@ -56,8 +65,9 @@ def image_outline(obj: ObjectSpec, camera: CameraSpec, *, outer: bool) -> np.nda
     return convex_hull_2d(np.stack([rel @ right / z, rel @ up / z], axis=1))
 
 
-def _inside_with_margin(points: np.ndarray, hull: np.ndarray, margin: float) -> bool:
-    """Whether every point lies inside the CCW convex polygon, at least ``margin`` from its edges."""
+def inside_with_margin(points: np.ndarray, hull: np.ndarray, margin: float) -> bool:
+    """Whether every point of ``points`` (k, 2) lies inside the CCW convex polygon ``hull`` (m, 2), at least
+    ``margin`` (in the points' units) from its edges' lines."""
     edges = np.roll(hull, -1, axis=0) - hull
     lengths = np.linalg.norm(edges, axis=1)
     rel = points[:, None, :] - hull[None, :, :]
@@ -67,7 +77,7 @@ def _inside_with_margin(points: np.ndarray, hull: np.ndarray, margin: float) -> 
 
 def extent_along(obj: ObjectSpec, direction: np.ndarray) -> tuple[float, float]:
     """(min, max) of the footprint projected onto a unit floor direction, metres."""
-    if obj.shape == "box":
+    if obj.shape in ("box", "mesh"):
         proj = footprint_polygon(obj) @ direction
         return float(proj.min()), float(proj.max())
     c = float(np.dot(obj.position[:2], direction))
@@ -92,6 +102,6 @@ def occludes(front: ObjectSpec, back: ObjectSpec, camera: CameraSpec, margin_px:
     if extent_along(front, d)[1] >= extent_along(back, d)[0]:
         return False
     pixel = 2 * math.tan(math.radians(camera.fovy_deg) / 2) / camera.height
-    return _inside_with_margin(
+    return inside_with_margin(
         image_outline(back, camera, outer=True), image_outline(front, camera, outer=False), margin_px * pixel
     )
