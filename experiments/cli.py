@@ -20,6 +20,10 @@ def default_instances() -> Path:
     return repo / DEFAULT_INSTANCES
 
 
+#: ``jaxrecon generate``'s default scenarios: the paper's nine, and with ``--ycb`` the three YCB ones.
+PAPER_SCENARIOS = "5-1,5-2,5-3,8-1,8-2,8-3,11-1,11-2,11-3"
+YCB_SCENARIOS = "ycb-5,ycb-8,ycb-11"
+
 #: Compilations shorter than this are not written to the persistent cache, seconds (JAX's default is 1 s; most of
 #: the planner's kernels compile faster than that, and all of them together take about 50 s).
 JAX_CACHE_MIN_COMPILE_S = 0.05
@@ -69,12 +73,26 @@ def cmd_demo(args) -> int:
 
 
 def cmd_generate(args) -> int:
-    """Generate instances following the paper's distribution."""
-    from sims.generate import generate_instance_set
+    """Generate instances following the paper's distribution (boxes and cylinders, or with ``--ycb`` YCB models)."""
+    import dataclasses
+
     from sims.instances import save_instances
 
-    scenarios = [s.strip() for s in args.scenarios.split(",") if s.strip()]
-    result = generate_instance_set(seed=args.seed, scenarios=scenarios, per_scenario=args.per_scenario)
+    default = YCB_SCENARIOS if args.ycb else PAPER_SCENARIOS
+    scenarios = [s.strip() for s in (args.scenarios or default).split(",") if s.strip()]
+    if args.ycb:
+        from sims.generate_ycb import generate_ycb_instance_set
+
+        result = generate_ycb_instance_set(seed=args.seed, scenarios=scenarios, per_scenario=args.per_scenario)
+        command = (
+            f"jaxrecon generate --ycb --seed {args.seed} --scenarios {','.join(scenarios)} "
+            f"--per-scenario {args.per_scenario} --out {args.out}"
+        )
+        result = dataclasses.replace(result, meta={"command": command, **result.meta})
+    else:
+        from sims.generate import generate_instance_set
+
+        result = generate_instance_set(seed=args.seed, scenarios=scenarios, per_scenario=args.per_scenario)
     save_instances(result, args.out)
     print(f"wrote {len(result.instances)} instances to {args.out}")
     return 0
@@ -157,13 +175,21 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--jax-cache", default=None, metavar="DIR", help=JAX_CACHE_HELP)
     demo.set_defaults(func=cmd_demo)
 
-    gen = sub.add_parser("generate", help="generate instances following the paper's distribution")
+    gen = sub.add_parser(
+        "generate",
+        help="generate instances following the paper's distribution (--ycb: scenes of YCB models)",
+        description="Write an instance file of random scenes whose object 0 starts hidden behind object 1: boxes and "
+        "cylinders in the paper's scenarios n-k, or with --ycb distinct YCB models in scenarios ycb-n "
+        "(sims.generate_ycb).",
+    )
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument(
         "--scenarios",
-        default="5-1,5-2,5-3,8-1,8-2,8-3,11-1,11-2,11-3",
-        help="comma-separated scenarios n-k (default: all nine)",
+        default=None,
+        help=f"comma-separated scenarios n-k, or ycb-n with --ycb (default: {PAPER_SCENARIOS}; with --ycb "
+        f"{YCB_SCENARIOS})",
     )
+    gen.add_argument("--ycb", action="store_true", help="scenes of YCB models (sims.generate_ycb) instead of boxes")
     gen.add_argument("--per-scenario", type=int, default=10)
     gen.add_argument("--out", required=True, help="instance file to write")
     gen.set_defaults(func=cmd_generate)

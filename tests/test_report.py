@@ -129,3 +129,32 @@ def test_the_papers_table1_is_transcribed_from_the_paper(paper_path):
         line = re.search(rf"^{algorithm}\t(.+)$", text, re.M).group(1).split("\t")
         paper = {s: int(re.sub(r"\D", "", v)) for s, v in zip(header, line)}
         assert paper == numbers, algorithm
+
+
+def test_ycb_scenarios_are_columns_after_the_papers_in_order(tmp_path):
+    from experiments.report import load_sweep, scenario_key, table1, table1_markdown
+
+    assert sorted(["ycb-11", "11-3", "ycb-5", "5-1", "ycb-8"], key=scenario_key) == [
+        "5-1",
+        "11-3",
+        "ycb-5",
+        "ycb-8",
+        "ycb-11",
+    ]
+    folder = tmp_path / "sweep"
+    folder.mkdir()
+    names = ["ycb-11-2", "ycb-5-1", "5-1-1", "ycb-8-3", "ycb-5-2"]
+    lines = [json.dumps(record(n, "ours", 0, n != "ycb-5-2", 100.0, 5, 0.0)) for n in names]
+    (folder / "trials.jsonl").write_text("\n".join(lines) + "\n")
+    records, scenarios, _ = load_sweep(folder)  # without sweep.json: the name less its index
+    rows = table1(records, scenarios)
+    assert [(r["scenario"], r["trials"], r["successes"]) for r in rows] == [
+        ("5-1", 1, 1),
+        ("ycb-5", 2, 1),
+        ("ycb-8", 1, 1),
+        ("ycb-11", 1, 1),
+    ]
+    assert (
+        rows[1]["paper_success_rate_pct"] == PAPER_TABLE1["ours"]["ycb-5"] and rows[3]["paper_success_rate_pct"] is None
+    )
+    assert "| 5-1 | ycb-5 | ycb-8 | ycb-11 |" in table1_markdown(rows)

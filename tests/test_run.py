@@ -281,6 +281,24 @@ def test_plan_seeds_timeouts_and_selection(paper):
         select_instances(paper.instances, "7-7")
 
 
+def test_ycb_scenarios_select_and_time_their_instances():
+    from pathlib import Path
+
+    from experiments.run import scenario_of
+    from sims.instances import load_instances
+
+    ycb = load_instances(Path(__file__).resolve().parents[1] / "benchmarks" / "ycb_instances.json")
+    instances = select_instances(ycb.instances, "ycb-5,ycb-11-3")
+    assert [i.name for i in instances] == [f"ycb-5-{k}" for k in range(1, 11)] + ["ycb-11-3"]
+    assert [i.name for i in select_instances(ycb.instances, "ycb-11")] == [f"ycb-11-{k}" for k in range(1, 11)]
+    specs = plan_trials(ycb, instances, ["ours"], trials=1, seed=0)
+    assert {s.timeout_s for s in specs if s.instance.name.startswith("ycb-5-")} == {250.0}
+    assert {s.timeout_s for s in specs if s.instance.name == "ycb-11-3"} == {700.0}
+    assert {scenario_of(i) for i in ycb.instances} == {"ycb-5", "ycb-8", "ycb-11"}
+    with pytest.raises(RunError, match="ycb-1"):
+        select_instances(ycb.instances, "ycb-1")
+
+
 @pytest.mark.parametrize("pin", [True, False])
 def test_local_workers_each_get_their_own_cpu_unless_told_not_to(fakes, paper_path, tmp_path, pin):
     from experiments.run import worker_cpus
