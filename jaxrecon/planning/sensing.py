@@ -12,6 +12,7 @@ import numpy as np
 
 from jaxrecon.camera import Camera
 from jaxrecon.perception import order
+from jaxrecon.planning.condition import condition_problem
 from jaxrecon.planning.grasping import GraspConfig, pick, put_back, recovery_note
 from jaxrecon.planning.infogain import capacity_for, info_gain_batch, sample_sensing_poses
 from jaxrecon.planning.primitives import (
@@ -148,13 +149,17 @@ def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig, centre) -> tuple
 def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig()) -> PrimitiveResult:
     """Grasp object ``i``, extract it, sense it from info-gain-chosen poses, put it back exactly, retreat, home.
 
+    Refused before anything moves when ``i`` may not be touched (:func:`primitives.refusal`), when it may violate
+    the extraction condition (:func:`condition.condition_problem`, for scenes without the prism prior), or when its
+    extraction sweep meets something.
+
     Any failure after the attach puts the object back first (:func:`grasping.put_back`); the result's reason
     says whether that worked and ``details["still_held"]`` whether the robot still holds it.
     """
     t0 = time.perf_counter()
     _reset(ctx)
     i = int(i)
-    why = holding(ctx) or refusal(ctx.belief, i)
+    why = holding(ctx) or refusal(ctx.belief, i) or condition_problem(ctx.belief, i, ctx.floor_band_m)
     if not why:
         if grasp_point(ctx.belief, i) is None:
             why = f"object {i} has no observed surface"
