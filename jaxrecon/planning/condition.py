@@ -9,12 +9,14 @@ condition holds by shape (``PerceptionConfig.prism_objects``). A general shape c
 part of itself: under an overhang, behind a spout, inside a handle turned away. There the object may extend into
 rows that the cut gave up, and its sweep would not be the one checked.
 
-:func:`condition_problem` looks for that before an object that never moved is first picked: space the object
+:func:`suspect_voxels` looks for that before an object that never moved is first picked: space the object
 could fill (never observed free, or observed occupied, in its grid) inside its own observed footprint (the hull of
 its back-projected surface points, which lies inside its top-down projection), above the floor band and below the
 highest point seen of it, in rows with no surface evidence in front. Under the condition such space holds no part
-of the object, yet nothing showed it free; the object may violate the condition, and the primitives refuse to move
-it (the reason names the object and the count), rather than moving it on a volume that may not hold it.
+of the object, yet nothing showed it free (under a cup's rim on its far flank, say); the object may violate the
+condition there. The planner does not move it on a volume that may not hold it: the pick keeps that space in the
+object's volume and the extraction check sweeps it too (:func:`possible_hidden`), so the object is moved only if
+that sweep is safe as well; a refusal then says the object may violate the condition (:func:`condition_note`).
 """
 
 from __future__ import annotations
@@ -27,9 +29,6 @@ from jaxrecon.perception import footprint as observed
 from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.polygons import convex_hull_2d
-
-#: Suspect voxels tolerated (none: one hidden row inside the footprint is enough to doubt the condition).
-MAX_SUSPECT_VOXELS = 0
 
 
 def suspect_voxels(belief: Belief, slot: int, floor_band_m: float) -> np.ndarray:
@@ -65,16 +64,26 @@ def suspect_voxels(belief: Belief, slot: int, floor_band_m: float) -> np.ndarray
     return cons & ~behind & in_hull[:, :, None] & band[None, None, :]
 
 
-def condition_problem(belief: Belief, slot: int, floor_band_m: float) -> str:
-    """Why ``slot`` may violate the extraction condition (module docs), or "". Checked only for objects that never
-    moved, in a belief without the prism prior (``PerceptionConfig.prism_objects`` False); a prism's rows are
-    covered by its front by shape."""
+def possible_hidden(belief: Belief, slot: int, floor_band_m: float = 0.01) -> np.ndarray:
+    """(X, Y, Z) bool: the space ``slot``'s object may fill though the extraction condition's evidence does not
+    show it (:func:`suspect_voxels`), for an object that never moved in a belief without the prism prior
+    (``PerceptionConfig.prism_objects`` False); all False otherwise (a prism's rows are covered by its front by
+    shape; a moved object was reconstructed from every side its sensing showed). The pick keeps this space in the
+    held volume (:func:`jaxrecon.planning.primitives.mark_outside_empty` does not clear it) and the extraction
+    check sweeps it (:func:`jaxrecon.planning.primitives.extraction_hits`), so an object that violates the
+    condition there is moved only if that sweep is safe too. ``floor_band_m``: the planner's floor band."""
     if belief.config.prism_objects or bool(np.asarray(belief.moved)[slot]):
+        return np.zeros(belief.models.grid.shape, bool)
+    return suspect_voxels(belief, slot, floor_band_m)
+
+
+def condition_note(belief: Belief, slot: int, floor_band_m: float = 0.01) -> str:
+    """ "" or a note that ``slot`` may violate the extraction condition (:func:`possible_hidden` is not empty), for
+    a refusal's reason."""
+    k = int(np.count_nonzero(possible_hidden(belief, slot, floor_band_m)))
+    if k == 0:
         return ""
-    k = int(np.count_nonzero(suspect_voxels(belief, slot, floor_band_m)))
-    if k > MAX_SUSPECT_VOXELS:
-        return (
-            f"object {slot} may violate the extraction condition: {k} voxels inside its observed footprint, in rows"
-            " with no visible surface in front, were never seen free (part of it may hide there); not moved"
-        )
-    return ""
+    return (
+        f"object {slot} may violate the extraction condition ({k} voxels inside its observed footprint, in rows with"
+        " no visible surface in front, never seen free, are swept as part of it)"
+    )

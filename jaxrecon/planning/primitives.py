@@ -60,6 +60,7 @@ from jaxrecon.env import Environment, ScenePriors
 from jaxrecon.perception import footprint, order, volumes
 from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
 from jaxrecon.perception.update import perceive
+from jaxrecon.planning import condition
 from jaxrecon.planning import placement as placements
 from jaxrecon.planning.collision import BeliefCollisionChecker
 from jaxrecon.planning.kinematics import RobotKinematics
@@ -360,6 +361,7 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     obstacles (module docs).
     """
     vols = volumes.plausible_volumes(belief)
+    vols[slot] |= condition.possible_hidden(belief, slot)  # a general shape's unverified rows are swept too
     if not vols[slot].any():
         return [], 0, f"object {slot} has no volume"
     rest_ws = workspace_cons(belief, exact=False)[slot]
@@ -497,7 +499,8 @@ def mark_outside_empty(
 ) -> Belief:
     """The belief with ``slot``'s grid voxels outside the workspace (at its current, unmoved pose) observed
     empty: the object stood inside the shelf (see the module docs); and those outside :func:`behind_observed`
-    (:func:`volumes.behind_observed`, the paper's extraction condition). Only for an unmoved slot.
+    (:func:`volumes.behind_observed`, the paper's extraction condition) but for the space a general shape may fill
+    where the condition is not shown (:func:`condition.possible_hidden`). Only for an unmoved slot.
 
     PRIOR (an assumption, not an observation): with ``front_x`` (world x of the observed front surface) and
     ``max_depth_m`` given, the grid voxels whose centres lie farther than ``max_depth_m`` behind ``front_x``
@@ -511,7 +514,8 @@ def mark_outside_empty(
     lo = np.asarray(ws.origin_m) - 0.5 * m.grid.voxel_m
     hi = np.asarray(ws.high_m) + 0.5 * m.grid.voxel_m
     outside = ~np.all((c >= lo) & (c <= hi), axis=-1)
-    outside |= ~volumes.behind_observed(belief, slot)
+    # The extraction condition's cut, less the space a general shape may fill where the condition is not shown.
+    outside |= ~volumes.behind_observed(belief, slot) & ~condition.possible_hidden(belief, slot)
     if front_x is not None and max_depth_m is not None:
         outside |= c[..., 0] > float(front_x) + float(max_depth_m)
     outside = jnp.asarray(outside)

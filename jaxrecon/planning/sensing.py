@@ -12,7 +12,7 @@ import numpy as np
 
 from jaxrecon.camera import Camera
 from jaxrecon.perception import order
-from jaxrecon.planning.condition import condition_problem
+from jaxrecon.planning.condition import condition_note
 from jaxrecon.planning.grasping import GraspConfig, pick, put_back, recovery_note
 from jaxrecon.planning.infogain import capacity_for, info_gain_batch, sample_sensing_poses
 from jaxrecon.planning.primitives import (
@@ -149,9 +149,10 @@ def _sensing_pose(ctx: Planner, i: int, cfg: ReconstructConfig, centre) -> tuple
 def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig()) -> PrimitiveResult:
     """Grasp object ``i``, extract it, sense it from info-gain-chosen poses, put it back exactly, retreat, home.
 
-    Refused before anything moves when ``i`` may not be touched (:func:`primitives.refusal`), when it may violate
-    the extraction condition (:func:`condition.condition_problem`, for scenes without the prism prior), or when its
-    extraction sweep meets something.
+    Refused before anything moves when ``i`` may not be touched (:func:`primitives.refusal`) or when its extraction
+    sweep meets something; for a general shape the sweep includes the space it may fill where the extraction
+    condition is not shown (:func:`condition.possible_hidden`), and the reason then says so
+    (:func:`condition.condition_note`).
 
     Any failure after the attach puts the object back first (:func:`grasping.put_back`); the result's reason
     says whether that worked and ``details["still_held"]`` whether the robot still holds it.
@@ -159,13 +160,15 @@ def reconstruct(ctx: Planner, i: int, cfg: ReconstructConfig = ReconstructConfig
     t0 = time.perf_counter()
     _reset(ctx)
     i = int(i)
-    why = holding(ctx) or refusal(ctx.belief, i) or condition_problem(ctx.belief, i, ctx.floor_band_m)
+    why = holding(ctx) or refusal(ctx.belief, i)
     if not why:
         if grasp_point(ctx.belief, i) is None:
             why = f"object {i} has no observed surface"
         else:  # the pull-out sweep of the volume it will carry (with the size prior)
             b_cut = with_grasp_cuts(ctx.belief, i, cfg.assumed_max_depth_m)
             why = extraction_problem(b_cut, i, cfg.lift_m, ctx.floor_band_m)
+            note = condition_note(b_cut, i, ctx.floor_band_m) if why else ""
+            why = f"{note}: {why}" if note else why
     if why:
         return _done(ctx, "refused", why, t0)
     centre = sensing_centre(cfg, float(grasp_point(ctx.belief, i)[1]))
