@@ -297,20 +297,41 @@ def test_a_picks_family_has_its_lift_accepted_by_the_approach_filter(scene):
     assert chain is not None
 
 
-def _true_front_x(obj: ObjectSpec, xy, yaw: float) -> float:
-    """World x of the front-most point of an upright box or cylinder centred at ``xy`` turned by ``yaw``."""
+def _true_front_x(obj: ObjectSpec, xy, yaw: float, y_span=None) -> float:
+    """World x of the front-most point of an upright box or cylinder centred at ``xy`` turned by ``yaw``; with
+    ``y_span`` (lo, hi), of its part between those y (where a cup spanning them first meets it)."""
+    if y_span is None:
+        if obj.shape == "cylinder":
+            return float(xy[0]) - obj.radius
+        c, s = np.cos(yaw), np.sin(yaw)
+        hx, hy = obj.size[0] / 2, obj.size[1] / 2
+        return float(xy[0]) - (abs(c) * hx + abs(s) * hy)
+    ys = np.linspace(*y_span, 2001)
     if obj.shape == "cylinder":
-        return float(xy[0]) - obj.radius
-    c, s = np.cos(yaw), np.sin(yaw)
-    hx, hy = obj.size[0] / 2, obj.size[1] / 2
-    return float(xy[0]) - (abs(c) * hx + abs(s) * hy)
+        d = obj.radius**2 - (ys - xy[1]) ** 2
+        return float(np.min(xy[0] - np.sqrt(d[d >= 0])))
+    from jaxrecon.perception.footprint import front_x
+    from sims.instances import footprint_polygon
+
+    fx = front_x(footprint_polygon(dataclasses.replace(obj, position=(*xy[:2], 0.0), yaw=yaw)), ys)
+    return float(fx[np.isfinite(fx)].min())
+
+
+def _grasp_gap(b, k: int, obj: ObjectSpec, yaw: float) -> float:
+    """How far the grasp point of slot ``k`` stands in front of the true surface the cup first meets."""
+    from jaxrecon.planning.primitives import CUP_RADIUS_M, grasp_point
+
+    g = grasp_point(b, k)
+    span = (g[1] - CUP_RADIUS_M, g[1] + CUP_RADIUS_M)
+    return _true_front_x(obj, obj.position, yaw, span) - g[0]
 
 
 def test_grasp_points_stand_just_in_front_of_the_true_faces(paper):
-    """First view of a box turned 0.4 rad, an aligned box and a cylinder: each grasp point lies in front of its
-    object's true front-most point, by at most 2 mm. The objects and their grids turned about each object's
-    centre and a frame fused (as after a turned placement): the same. Without footprints (the voxel rule),
-    the turned grids' grasp points stay in front of the true faces, before the new frame and after."""
+    """First view of a box turned 0.4 rad, an aligned box, a cylinder and a long box turned 0.1 rad: each grasp
+    point lies in front of the true surface its cup first meets (over the cup's span in y), by at most 2 mm. The
+    objects and their grids turned about each object's centre and a frame fused (as after a turned placement): the
+    same. Without footprints (the voxel rule), the turned grids' grasp points stay in front of the true faces,
+    before the new frame and after."""
     import dataclasses as dc
 
     from jaxrecon.perception import PerceptionConfig, init_belief, perceive
@@ -320,8 +341,9 @@ def test_grasp_points_stand_just_in_front_of_the_true_faces(paper):
         ObjectSpec("box", (0.08, -0.15, 0.046), 0.4, size=(0.05, 0.08, 0.09)),
         ObjectSpec("box", (0.07, 0.02, 0.046), 0.0, size=(0.04, 0.06, 0.09)),
         ObjectSpec("cylinder", (0.08, 0.2, 0.046), 0.0, radius=0.02, height=0.09),
+        ObjectSpec("box", (0.09, -0.3, 0.061), 0.1, size=(0.05, 0.1, 0.12)),  # its front layer runs along its face
     )
-    instance = Instance(name="faces", n_objects=3, level=1, objects=objects)
+    instance = Instance(name="faces", n_objects=4, level=1, objects=objects)
 
     def without_footprints(b):
         return dc.replace(b, models=dc.replace(b.models, footprint_h=jnp.full_like(b.models.footprint_h, -jnp.inf)))
@@ -329,7 +351,7 @@ def test_grasp_points_stand_just_in_front_of_the_true_faces(paper):
     with World(instance, paper.shelf, paper.camera) as world:
         first = perceive(init_belief(PerceptionConfig.for_shelf(world.shelf)), world.observe())
         for k, obj in enumerate(objects):
-            gap = _true_front_x(obj, obj.position, obj.yaw) - grasp_point(first, k)[0]
+            gap = _grasp_gap(first, k, obj, obj.yaw)
             assert 0 < gap <= 2e-3, (k, gap)
         for yaw in (0.3, 0.785, 2.36):
             c, s = np.cos(yaw), np.sin(yaw)
@@ -345,11 +367,11 @@ def test_grasp_points_stand_just_in_front_of_the_true_faces(paper):
                 T_obj[:3, 3] = centre
                 world.truth.set_object_pose(k, T_obj)
             models = dc.replace(first.models, T_world_grid=jnp.asarray(T, jnp.float32))
-            stale = dc.replace(first, models=models, moved=first.moved.at[:3].set(True))
+            stale = dc.replace(first, models=models, moved=first.moved.at[: len(objects)].set(True))
             fresh = perceive(stale, world.observe())
             for k, obj in enumerate(objects):
                 true_x = _true_front_x(obj, obj.position, obj.yaw + yaw)
                 for b in (stale, fresh):
                     assert true_x - grasp_point(without_footprints(b), k)[0] > 0, (yaw, k)
-                gap = true_x - grasp_point(fresh, k)[0]
+                gap = _grasp_gap(fresh, k, obj, obj.yaw + yaw)
                 assert 0 < gap <= 2e-3, (yaw, k, gap)
