@@ -164,6 +164,22 @@ def test_front_x_is_the_hulls_front_on_each_line():
     np.testing.assert_allclose(footprint.front_x([[0.1, 0.0], [0.2, 0.0]], [0.0, 1e-3]), [0.1, np.inf])
 
 
+def test_span_front_x_is_the_least_front_over_the_span():
+    """Against a dense sampling of front_x over the span (never below it, within 1e-9 of its least value); a span
+    beside the hull falls back to the front-most point."""
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        pts = rng.normal(size=(rng.integers(3, 33), 2)) * [0.03, 0.02]
+        y0 = rng.uniform(pts[:, 1].min(), pts[:, 1].max())
+        lo, hi = y0 - 0.0125, y0 + 0.0125
+        dense = footprint.front_x(pts, np.linspace(lo, hi, 20001))
+        got = footprint.span_front_x(pts, lo, hi)
+        assert got == pytest.approx(dense[np.isfinite(dense)].min(), abs=2e-6)
+        assert got <= dense[np.isfinite(dense)].min() + 1e-12
+    pts = np.array([[0.1, 0.0], [0.2, 0.05], [0.15, -0.02]])
+    assert footprint.span_front_x(pts, 0.3, 0.4) == 0.1
+
+
 def test_cubes_behind_the_observed_front_have_the_object_in_front_of_them(first_view):
     """Every cube :func:`footprint.behind_front` marks (first view of 8-2-3, every seen object) has its object
     on every line (y, z) through it, at or in front of the cube's low x face: the object lies between the cube

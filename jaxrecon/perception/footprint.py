@@ -162,6 +162,18 @@ def front_x(xy, ys) -> np.ndarray:
     return out
 
 
+def span_front_x(xy, y_lo: float, y_hi: float) -> float:
+    """The front (least x) of the convex hull of the points ``xy`` (M, 2) over the lines ``y_lo <= y <= y_hi``,
+    metres: where something spanning those y and moving along +x first meets the hull. Exact: the hull's front is
+    piecewise linear in y, so its least value on the span is at the span's ends or at a point inside it
+    (:func:`front_x`). The hull's front-most point where the hull does not reach the span."""
+    pts = np.asarray(xy, np.float64).reshape(-1, 2)
+    inside = pts[(pts[:, 1] >= y_lo) & (pts[:, 1] <= y_hi), 1]
+    fx = front_x(pts, np.concatenate([[y_lo, 0.5 * (y_lo + y_hi), y_hi], inside]))
+    fx = fx[np.isfinite(fx)]
+    return float(fx.min()) if len(fx) else float(pts[:, 0].min())
+
+
 def behind_front(models, slot: int, grid, above_m: float) -> np.ndarray:
     """(X, Y, Z) bool cubes of ``grid`` (the workspace) wholly behind ``slot``'s observed front: for every y of the
     cube, the hull of its kept points (:func:`points_world`) reaches that y at an x at or before the cube's low x

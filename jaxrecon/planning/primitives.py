@@ -257,10 +257,10 @@ def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
 
     y and z: the mean of the front layer of the optimistic volume (voxel centres within 1.5 voxels of its
     front-most one). x, for an upright grid with an observed footprint (:mod:`jaxrecon.perception.footprint`):
-    the footprint's front over the cup's span ``y +- CUP_RADIUS_M`` (:func:`cup_front_x`; an exact surface point
-    where the span holds the footprint's front-most point) less ``FOOTPRINT_FACE_MARGIN_M``: the cup first meets
-    the object there, so a box turned a few degrees, whose front layer reaches far along its long face from the
-    front corner, is touched on that face and not 5 mm short of it. This rests on
+    the footprint's front over the cup's span ``y +- CUP_RADIUS_M`` (:func:`footprint.span_front_x`; an exact
+    surface point where the span holds the footprint's front-most point) less ``FOOTPRINT_FACE_MARGIN_M``: the cup
+    first meets the object there, so a box turned a few degrees, whose front layer reaches far along its long face
+    from the front corner, is touched on that face and not 5 mm short of it. This rests on
     the footprint holding the object's true front: the front-most point of an unoccluded convex object faces
     the camera, and the planner senses after every placement (a grid turned in the belief with no frame since
     can bring an unseen back to the front). After several views the optimistic voxels can reach a voxel past
@@ -283,25 +283,13 @@ def grasp_point(belief: Belief, slot: int) -> np.ndarray | None:
     seen = footprint.points_world(belief.models, slot)
     if len(seen) >= 3 and np.allclose(T[:3, 2], [0, 0, 1], atol=1e-3):
         y = face[:, 1].mean()
-        return np.array([cup_front_x(seen, y) - FOOTPRINT_FACE_MARGIN_M, y, face[:, 2].mean()])
+        x = footprint.span_front_x(seen, y - CUP_RADIUS_M, y + CUP_RADIUS_M)  # where the cup first meets it
+        return np.array([x - FOOTPRINT_FACE_MARGIN_M, y, face[:, 2].mean()])
     spread = float(np.abs(T[0, :3]).sum())  # 1 for a world-aligned grid: cube corners this many v / 2 ahead
     reach = v / 2 if spread < 1 + 1e-3 else v / 2 * spread + v / 2
     plausible = slot_points(belief, slot, volumes.plausible_volumes(belief)[slot])
     cons_front = plausible[:, 0].min() - v / 2 * spread if len(plausible) else np.inf
     return np.array([min(front - reach, cons_front - v / 2), face[:, 1].mean(), face[:, 2].mean()])
-
-
-def cup_front_x(points_xy: np.ndarray, y: float, radius_m: float = CUP_RADIUS_M) -> float:
-    """The front (least x) of the convex hull of ``points_xy`` (M, 2) (an observed footprint, world metres) over the
-    suction cup's span ``y +- radius_m``: where a cup centred at ``y`` and pointing along +x first meets it. Exact:
-    the hull's front is piecewise linear in y, so its least value on the span is at the span's ends or at a hull
-    vertex inside it (:func:`footprint.front_x`). Falls back to the hull's front-most point where the hull does not
-    reach the span."""
-    pts = np.asarray(points_xy, np.float64).reshape(-1, 2)
-    ys = np.concatenate([[y - radius_m, y, y + radius_m], pts[np.abs(pts[:, 1] - y) <= radius_m, 1]])
-    fx = footprint.front_x(pts, ys)
-    fx = fx[np.isfinite(fx)]
-    return float(fx.min()) if len(fx) else float(pts[:, 0].min())
 
 
 def tcp_pose(p) -> np.ndarray:
