@@ -505,6 +505,22 @@ def generate_instance(
     )
 
 
+def check_set_arguments(seed, scenarios, per_scenario, parse) -> list:
+    """The parsed scenarios (``parse`` of each of ``scenarios``, a string or a sequence of them) of an instance set,
+    after checking the set's arguments. Raises ValueError: a negative or non-integer seed, a non-positive or
+    non-integer ``per_scenario``, a repeated scenario (or what ``parse`` raises)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if isinstance(per_scenario, bool) or not isinstance(per_scenario, (int, np.integer)) or per_scenario < 1:
+        raise ValueError(f"per_scenario must be a positive integer, got {per_scenario!r}")
+    if isinstance(scenarios, str):
+        scenarios = [scenarios]
+    parsed = [parse(s) for s in scenarios]
+    if len(set(parsed)) != len(parsed):
+        raise ValueError(f"scenarios repeat: {list(scenarios)}")
+    return parsed
+
+
 def parse_scenario(scenario: str) -> tuple[int, int]:
     """``"n-k"`` -> (n objects, level k). Raises ValueError on anything else."""
     parts = str(scenario).split("-")
@@ -541,15 +557,7 @@ def generate_instance_set(
       GenerationError: an instance could not be generated within the attempt bounds.
       ValueError: bad arguments.
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    if isinstance(per_scenario, bool) or not isinstance(per_scenario, (int, np.integer)) or per_scenario < 1:
-        raise ValueError(f"per_scenario must be a positive integer, got {per_scenario!r}")
-    if isinstance(scenarios, str):
-        scenarios = [scenarios]
-    parsed = [parse_scenario(s) for s in scenarios]
-    if len(set(parsed)) != len(parsed):
-        raise ValueError(f"scenarios repeat: {list(scenarios)}")
+    parsed = check_set_arguments(seed, scenarios, per_scenario, parse_scenario)
     shelf = shelf or ShelfSpec()
     camera = camera or CameraSpec()
     instances = []

@@ -55,6 +55,7 @@ from sims.generate import (
     POSITION_DECIMALS,
     GenerationError,
     PlacementRegion,
+    check_set_arguments,
     hidden_by_rendering,
 )
 from sims.instances import CameraSpec, Instance, InstanceSet, ObjectSpec, ShelfSpec, check_scene, object_distance
@@ -534,15 +535,7 @@ def generate_ycb_instance_set(
       GenerationError: an instance could not be generated within the attempt bounds.
       ValueError: bad arguments.
     """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    if isinstance(per_scenario, bool) or not isinstance(per_scenario, (int, np.integer)) or per_scenario < 1:
-        raise ValueError(f"per_scenario must be a positive integer, got {per_scenario!r}")
-    if isinstance(scenarios, str):
-        scenarios = [scenarios]
-    counts = [parse_ycb_scenario(s) for s in scenarios]
-    if len(set(counts)) != len(counts):
-        raise ValueError(f"scenarios repeat: {list(scenarios)}")
+    counts = check_set_arguments(seed, scenarios, per_scenario, parse_ycb_scenario)
     shelf = shelf or ShelfSpec()
     camera = camera or CameraSpec()
     instances = []
