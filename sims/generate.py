@@ -362,12 +362,23 @@ def hidden_by_rendering(instance: Instance, shelf: ShelfSpec, camera: CameraSpec
         world.close()
 
 
-def _as_generator(rng_or_seed: np.random.Generator | np.random.SeedSequence | int) -> np.random.Generator:
+def as_generator(rng_or_seed: np.random.Generator | np.random.SeedSequence | int) -> np.random.Generator:
+    """A numpy Generator: the one given, or one seeded by a SeedSequence or an int. TypeError otherwise."""
     if isinstance(rng_or_seed, np.random.Generator):
         return rng_or_seed
     if isinstance(rng_or_seed, (np.random.SeedSequence, int, np.integer)) and not isinstance(rng_or_seed, bool):
         return np.random.default_rng(rng_or_seed)
     raise TypeError(f"expected a numpy Generator, SeedSequence or int seed, got {type(rng_or_seed).__name__}")
+
+
+def check_instance_arguments(n_objects, **attempt_bounds) -> None:
+    """Raise ValueError unless ``n_objects`` is an integer of at least 2 (object 0 hides behind object 1) and each
+    attempt bound (name = value) is at least 1."""
+    if isinstance(n_objects, bool) or not isinstance(n_objects, (int, np.integer)) or n_objects < 2:
+        raise ValueError(f"n_objects must be an integer >= 2 (object 0 hides behind object 1), got {n_objects!r}")
+    for label, value in attempt_bounds.items():
+        if value < 1:
+            raise ValueError(f"{label} must be >= 1, got {value!r}")
 
 
 def generate_instance(
@@ -418,20 +429,17 @@ def generate_instance(
     region = region or PlacementRegion.for_shelf(shelf)
     scenario = f"{n_objects}-{level}"
     name = name or scenario
-    if isinstance(n_objects, bool) or not isinstance(n_objects, (int, np.integer)) or n_objects < 2:
-        raise ValueError(f"n_objects must be an integer >= 2 (object 0 hides behind object 1), got {n_objects!r}")
+    check_instance_arguments(
+        n_objects,
+        max_object_attempts=max_object_attempts,
+        max_pair_attempts=max_pair_attempts,
+        max_instance_attempts=max_instance_attempts,
+    )
     if class_fractions is None and level not in LEVEL_FRACTIONS:
         raise ValueError(f"level must be one of {sorted(LEVEL_FRACTIONS)}, got {level!r}")
-    for label, value in (
-        ("max_object_attempts", max_object_attempts),
-        ("max_pair_attempts", max_pair_attempts),
-        ("max_instance_attempts", max_instance_attempts),
-    ):
-        if value < 1:
-            raise ValueError(f"{label} must be >= 1, got {value!r}")
     if not (math.isfinite(yaw_range_rad) and yaw_range_rad >= 0):
         raise ValueError(f"yaw_range_rad must be a finite number >= 0, got {yaw_range_rad!r}")
-    rng = _as_generator(rng_or_seed)
+    rng = as_generator(rng_or_seed)
     lo_s, hi_s = shelf.low, shelf.high
     if (
         region.low[0] < lo_s[0]

@@ -55,6 +55,8 @@ from sims.generate import (
     POSITION_DECIMALS,
     GenerationError,
     PlacementRegion,
+    as_generator,
+    check_instance_arguments,
     check_set_arguments,
     hidden_by_rendering,
 )
@@ -411,16 +413,13 @@ def generate_ycb_instance(
     region = region or PlacementRegion.for_shelf(shelf)
     scenario = f"ycb-{n_objects}"
     name = name or scenario
-    if isinstance(n_objects, bool) or not isinstance(n_objects, (int, np.integer)) or n_objects < 2:
-        raise ValueError(f"n_objects must be an integer >= 2 (object 0 hides behind object 1), got {n_objects!r}")
-    for label, value in (
-        ("max_object_attempts", max_object_attempts),
-        ("max_pair_attempts", max_pair_attempts),
-        ("max_instance_attempts", max_instance_attempts),
-    ):
-        if value < 1:
-            raise ValueError(f"{label} must be >= 1, got {value!r}")
-    rng = rng_or_seed if isinstance(rng_or_seed, np.random.Generator) else np.random.default_rng(rng_or_seed)
+    check_instance_arguments(
+        n_objects,
+        max_object_attempts=max_object_attempts,
+        max_pair_attempts=max_pair_attempts,
+        max_instance_attempts=max_instance_attempts,
+    )
+    rng = as_generator(rng_or_seed)
     models, _ = catalogue(tuple(candidates), rules)
 
     def fail(reason: str, message: str | None = None) -> GenerationError:
