@@ -3,7 +3,7 @@
 Slot ``i`` of the belief models object ``i`` (segmentation label ``i``). Per object, with the true object at its
 final pose (``world.truth.object_poses()``):
 
-* **voxel IoU** (:func:`voxel_iou`): on a :data:`LATTICE_M` lattice of world points (anchored at the world's
+* **voxel IoU** (:func:`voxel_ious`): on a :data:`LATTICE_M` lattice of world points (anchored at the world's
   origin) over the union of the true object's axis-aligned bounds and its model's, the intersection over union of
   the true occupancy (:func:`sims.geometry.model_points_inside`: a mesh's own solid, not its hull) and the model's.
   ``iou`` takes the reconstruction as the TSDF's inside (:func:`tsdf_occupancy`: where the eight voxels around a
@@ -140,6 +140,37 @@ def tsdf_occupancy(
     return np.where(observed, value < 0, in_mask(points_world, mask, grid, T_world_grid))
 
 
+def voxel_ious(
+    obj,
+    T_world_obj: np.ndarray,
+    mask: np.ndarray,
+    grid: VoxelGrid,
+    T_world_grid: np.ndarray,
+    step_m: float = LATTICE_M,
+    tsdf: np.ndarray | None = None,
+    weight: np.ndarray | None = None,
+) -> tuple[float, float | None]:
+    """(IoU of the mask, IoU of the TSDF's inside or None): the true object ``obj`` at ``T_world_obj`` (4, 4)
+    against the grid mask (X, Y, Z) on ``grid`` posed by ``T_world_grid`` (4, 4) and, with ``tsdf`` and ``weight``
+    (X, Y, Z), against :func:`tsdf_occupancy` (the mask where unobserved), both counted on one ``step_m``
+    :func:`lattice` over the union of the object's and the mask's bounds; in [0, 1]."""
+    lo, hi = object_bounds(obj, T_world_obj)
+    box = mask_bounds(mask, grid, T_world_grid)
+    if box is not None:
+        lo, hi = np.minimum(lo, box[0]), np.maximum(hi, box[1])
+    p = lattice(lo, hi, step_m)
+    truth = model_points_inside(obj, T_world_obj, p)
+
+    def iou(model: np.ndarray) -> float:
+        union = np.count_nonzero(truth | model)
+        return float(np.count_nonzero(truth & model)) / union if union else 0.0
+
+    of_mask = iou(in_mask(p, mask, grid, T_world_grid))
+    if tsdf is None:
+        return of_mask, None
+    return of_mask, iou(tsdf_occupancy(p, tsdf, weight, mask, grid, T_world_grid))
+
+
 def voxel_iou(
     obj,
     T_world_obj: np.ndarray,
@@ -150,21 +181,9 @@ def voxel_iou(
     tsdf: np.ndarray | None = None,
     weight: np.ndarray | None = None,
 ) -> float:
-    """IoU of the true object ``obj`` at ``T_world_obj`` (4, 4) and the grid mask (X, Y, Z) on ``grid`` posed by
-    ``T_world_grid`` (4, 4), counted on the ``step_m`` :func:`lattice` over the union of their bounds; in [0, 1].
-    With ``tsdf`` and ``weight`` (X, Y, Z), the model is :func:`tsdf_occupancy` (the mask where unobserved)."""
-    lo, hi = object_bounds(obj, T_world_obj)
-    box = mask_bounds(mask, grid, T_world_grid)
-    if box is not None:
-        lo, hi = np.minimum(lo, box[0]), np.maximum(hi, box[1])
-    p = lattice(lo, hi, step_m)
-    truth = model_points_inside(obj, T_world_obj, p)
-    if tsdf is None:
-        model = in_mask(p, mask, grid, T_world_grid)
-    else:
-        model = tsdf_occupancy(p, tsdf, weight, mask, grid, T_world_grid)
-    union = np.count_nonzero(truth | model)
-    return float(np.count_nonzero(truth & model)) / union if union else 0.0
+    """The one IoU of :func:`voxel_ious`: the TSDF's inside's with ``tsdf`` and ``weight``, else the mask's."""
+    of_mask, of_tsdf = voxel_ious(obj, T_world_obj, mask, grid, T_world_grid, step_m, tsdf, weight)
+    return of_mask if of_tsdf is None else of_tsdf
 
 
 def zero_crossings(tsdf: np.ndarray, weight: np.ndarray, grid: VoxelGrid) -> np.ndarray:
@@ -212,11 +231,6 @@ def chamfer(model_points: np.ndarray, true_points: np.ndarray) -> dict[str, floa
     return {"chamfer_m": 0.5 * (accuracy + completeness), "accuracy_m": accuracy, "completeness_m": completeness}
 
 
-def object_true_volume_m3(obj) -> float:
-    """The true object's volume, m^3 (a mesh's: its model's own solid, as the IoU's truth)."""
-    return float(true_volume_m3(obj))
-
-
 # ----------------------------------------------------------------------------- per object
 
 
@@ -252,16 +266,14 @@ def object_accuracy(belief, world) -> list[dict]:
     for i, obj in enumerate(objects):
         row = dict.fromkeys(ACCURACY_KEYS)
         row.update(object=i, shape=obj.shape, mesh=obj.mesh if obj.shape == "mesh" else None)
-        row["true_volume_m3"] = _rounded(object_true_volume_m3(obj), 9)
+        row["true_volume_m3"] = _rounded(true_volume_m3(obj), 9)  # a mesh's: its own solid, as the IoU's truth
         out.append(row)
         if i >= len(labels) or labels[i] < 0:
             continue
         row["status"] = STATUS_NAMES.get(int(codes[i]), str(int(codes[i])))
         row["volume_m3"] = _rounded(np.count_nonzero(masks[i]) * grid.voxel_volume_m3, 9)
-        row["iou"] = _rounded(
-            voxel_iou(obj, poses[i], masks[i], grid, T_world_grid[i], tsdf=tsdf[i], weight=weight[i]), 4
-        )
-        row["iou_volume"] = _rounded(voxel_iou(obj, poses[i], masks[i], grid, T_world_grid[i]), 4)
+        of_mask, of_tsdf = voxel_ious(obj, poses[i], masks[i], grid, T_world_grid[i], tsdf=tsdf[i], weight=weight[i])
+        row["iou"], row["iou_volume"] = _rounded(of_tsdf, 4), _rounded(of_mask, 4)
         vertices = _transform(T_world_grid[i], zero_crossings(tsdf[i], weight[i], grid))
         distances = chamfer(vertices, surface_points(obj, poses[i], SURFACE_SPACING_M))
         if distances is not None:

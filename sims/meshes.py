@@ -83,7 +83,6 @@ class MeshShape:
       hull_vertices: (H, 3) the capped convex hull's vertices, H <= MAX_HULL_VERTICES.
       hull_planes: (P, 4) the hull's facets ``(n, d)``: a point x lies inside when ``n . x <= d`` for all of them.
       extents: (3,) the bounding box's full size along x, y, z.
-      volume_m3: the hull's volume.
       mass_kg: the model's mass.
       handle_yaw: the direction of its handle (radians about +z), or None.
     """
@@ -94,7 +93,6 @@ class MeshShape:
     hull_vertices: np.ndarray
     hull_planes: np.ndarray
     extents: np.ndarray
-    volume_m3: float
     mass_kg: float
     handle_yaw: float | None
 
@@ -261,7 +259,6 @@ def load_mesh(ref: str) -> MeshShape:
         hull_vertices=hull_v,
         hull_planes=planes,
         extents=hi - lo,
-        volume_m3=volume,
         mass_kg=float(mass),
         handle_yaw=HANDLE_YAW.get(name),
     )

@@ -59,7 +59,7 @@ def suspect_voxels(belief: Belief, slot: int, floor_band_m: float) -> np.ndarray
         return none
     z = c[0, 0, :, 2]
     band = (z >= cfg.floor_z_m + floor_band_m + g.voxel_m) & (z <= top - g.voxel_m)
-    cons = np.asarray(volumes.conservative(m))[slot]
+    cons = (np.asarray(m.weight[slot]) == 0) | (np.asarray(m.tsdf[slot]) <= 0)  # volumes.conservative, this slot
     behind = volumes.behind_observed(belief, slot)
     return cons & ~behind & in_hull[:, :, None] & band[None, None, :]
 
