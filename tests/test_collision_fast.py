@@ -10,7 +10,7 @@ from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import PerceptionConfig, init_belief
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.update import perceive
-from jaxrecon.planning import collision_np, distance
+from jaxrecon.planning import collision_np, distance, sweep
 from jaxrecon.planning.collision import BeliefCollisionChecker
 from jaxrecon.planning.kinematics import RobotKinematics
 from sims.world import World
@@ -236,10 +236,10 @@ class _Boxes:
 
 def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
     """``check``'s belief part is exact for its obstacles: a configuration collides iff one of its capsule samples
-    lies closer than its clearance to a never-observed-free cube or to an object cube's box (brute force). That is
+    lies closer than its clearance to the box of a never-observed-free or an object cube (brute force). That is
     never more than the whole cubes would refuse, and never less than the objects' own voxels (their bounding
-    boxes) and the unseen cubes ask. The field bound alone would refuse more; the fast path never calls free what
-    check refuses."""
+    boxes) and the unseen fine voxels (``Belief.net_occluded_fine``) ask. The field bound alone would refuse more;
+    the fast path never calls free what check refuses."""
     import mujoco
 
     rng = np.random.default_rng(6)
@@ -254,7 +254,9 @@ def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
         lo = np.asarray(ws.origin_m) + np.argwhere(checker._full_mask) * v
         cubes = _Boxes(lo, lo + v)
         net = np.asarray(volumes.floor_cleared(belief.net_occluded, checker.floor_band_m, v))
-        unseen = np.asarray(ws.origin_m) + np.argwhere(net & checker._full_mask) * v
+        fg = belief.config.fine_workspace  # unseen: the fine voxels never observed free in unseen cubes
+        fine = sweep.fine_hidden(belief, net & checker._full_mask, checker.floor_band_m)
+        unseen = np.asarray(fg.origin_m) + np.argwhere(fine) * fg.voxel_m
         boxes = _Boxes(*(a[checker._full_mask] for a in (checker._exact[0]._box_lo, checker._exact[0]._box_hi)))
         vols, T = volumes.plausible_volumes(belief), np.asarray(belief.models.T_world_grid, np.float64)
         g = belief.models.grid
@@ -264,7 +266,7 @@ def test_check_decides_the_belief_part_by_exact_sample_distances(paper):
              for s in np.flatnonzero(np.asarray(belief.models.label) >= 0)]
         )  # fmt: skip
         assert np.allclose(T[:, :3, :3], np.eye(3))  # first view: every grid is aligned, its voxels their own boxes
-        own = _Boxes(np.vstack([unseen, vox - hv]), np.vstack([unseen + v, vox + hv]))
+        own = _Boxes(np.vstack([unseen, vox - hv]), np.vstack([unseen + fg.voxel_m, vox + hv]))
         m, d = checker.model, checker.data
         by = {name: [] for name in ("cubes", "boxes", "voxels", "bound")}
         for q in qs:

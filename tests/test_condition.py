@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jaxrecon.perception import order
-from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.belief import PerceptionConfig, init_belief, with_unobserved
 from jaxrecon.perception.update import perceive
 from jaxrecon.planning.condition import condition_note, possible_hidden, suspect_voxels
 from sims.instances import load_instances
@@ -86,7 +86,7 @@ def test_rows_hidden_inside_the_footprint_are_swept_as_the_object_and_reconstruc
         c = ws.centres_np()
         front_x = float(world.truth.object_poses()[s][0, 3]) - 0.06
         ahead = (c[..., 0] < front_x) & (c[..., 2] > z_lo) & (c[..., 2] < z_hi)
-        blind = dataclasses.replace(hidden, net_occluded=hidden.net_occluded | jnp.asarray(ahead))
+        blind = with_unobserved(hidden, ahead)
         why = extraction_problem(with_grasp_cuts(blind, s, 0.16), s, 0.02, 0.01)
         assert "never-observed-free" in why
         ctx = Planner.create(world, seed=0, belief=blind)

@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxrecon.perception import volumes
+from jaxrecon.perception.belief import with_unobserved
 from jaxrecon.planning.grasping import GraspConfig, pick, put_back
 from jaxrecon.planning.primitives import Planner, grasp_point, mark_outside_empty, set_grid_pose, workspace_cons
 from jaxrecon.planning.stacking import lift_sweep_problem
@@ -32,9 +32,9 @@ def scene(paper):
 
 def _mark_unseen(b, idx: np.ndarray):
     """``b`` with the workspace voxels ``idx`` (N, 3) never observed free."""
-    net = np.array(b.net_occluded)
-    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return dataclasses.replace(b, net_occluded=jnp.asarray(net))
+    mask = np.zeros(b.config.workspace.shape, bool)
+    mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return with_unobserved(b, mask)
 
 
 def _ws_index(b, pts_world: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """The exact stage's object boxes (``obstacle_boxes``): inside their workspace cubes, holding every point of the
 object voxels they stand for (aligned and turned grids), and the exact distance test on them against brute force;
 near objects the checker's exact stage frees points the whole cubes would refuse, and never one an object voxel
-or an unseen cube is near."""
+or an unseen fine voxel is near; unseen cubes' boxes hold their fine voxels never observed free."""
 
 from __future__ import annotations
 
@@ -16,8 +16,9 @@ import pytest
 from jaxrecon.env import ShapeError
 from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import PerceptionConfig, init_belief
+from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.update import perceive
-from jaxrecon.planning import collision_np, obstacle_boxes
+from jaxrecon.planning import collision_np, obstacle_boxes, sweep
 from jaxrecon.planning.collision import BeliefCollisionChecker
 from sims.world import World
 
@@ -108,7 +109,8 @@ def test_the_checkers_exact_stage_frees_points_near_objects_only_where_no_voxel_
         own_hi.append(c + g.voxel_m / 2)
         pts.append(c[rng.integers(0, len(c), 400)] + rng.normal(0, 0.012, (400, 3)))
     net = np.asarray(volumes.floor_cleared(belief.net_occluded, checker.floor_band_m, ws.voxel_m))
-    unseen = np.asarray(ws.origin_m) + np.argwhere(net) * ws.voxel_m
+    fg = belief.config.fine_workspace  # unseen space: the fine voxels never observed free in unseen cubes
+    unseen = np.asarray(fg.origin_m) + np.argwhere(sweep.fine_hidden(belief, net, checker.floor_band_m)) * fg.voxel_m
     pts = np.vstack(pts)
     clear = np.full(len(pts), 0.009)
     full = checker._full_mask
@@ -116,7 +118,32 @@ def test_the_checkers_exact_stage_frees_points_near_objects_only_where_no_voxel_
     whole = _brute_hits(pts, clear, cubes, cubes + ws.voxel_m)
     own_lo, own_hi = (np.clip(np.vstack(a), ws.origin_m, ws.high_m) for a in (own_lo, own_hi))  # no obstacle outside
     inside = np.all(own_lo < own_hi, axis=1)
-    own = _brute_hits(pts, clear, np.vstack([own_lo[inside], unseen]), np.vstack([own_hi[inside], unseen + ws.voxel_m]))
+    own = _brute_hits(pts, clear, np.vstack([own_lo[inside], unseen]), np.vstack([own_hi[inside], unseen + fg.voxel_m]))
     got = checker._exact[0].hits(pts, clear)
     assert not np.any(own & ~got) and not np.any(got & ~whole)
     assert (whole & ~got).sum() >= 20, (whole & ~got).sum()
+
+
+def test_hidden_boxes_hold_every_unseen_fine_voxel_and_nothing_outside_their_cubes():
+    """Random fine records: each unseen cube's box lies in the cube, holds every unseen fine voxel in it, and is the
+    least such box (the union of the fine voxels' bounds); cubes without an unseen fine voxel get none."""
+    rng = np.random.default_rng(5)
+    ws = VoxelGrid((0.0, -0.1, 0.0), 0.01, (6, 7, 5))
+    hidden = rng.random(ws.shape) < 0.6
+    fine = rng.random(tuple(2 * n for n in ws.shape)) < 0.3
+    fine[:2, :2, :2] = True  # one cube wholly unseen
+    hidden[0, 0, 0] = True
+    flat, lo, hi = obstacle_boxes.hidden_boxes(hidden, fine, ws)
+    f = fine.reshape(6, 2, 7, 2, 5, 2) & hidden[:, None, :, None, :, None]
+    want = np.argwhere(f.any(axis=(1, 3, 5)))
+    np.testing.assert_array_equal(np.stack(np.unravel_index(flat, ws.shape), 1), want)
+    v = ws.voxel_m / 2
+    for k, (i, j, m) in enumerate(want):
+        kids = np.argwhere(f[i, :, j, :, m, :]) + 2 * np.array([i, j, m])
+        box_lo = np.asarray(ws.origin_m) + kids.min(0) * v
+        box_hi = np.asarray(ws.origin_m) + (kids.max(0) + 1) * v
+        np.testing.assert_allclose(lo[k], box_lo, atol=1e-12)
+        np.testing.assert_allclose(hi[k], box_hi, atol=1e-12)
+    k0 = int(np.flatnonzero(flat == 0)[0])  # the wholly unseen cube: the whole cube
+    np.testing.assert_allclose(hi[k0] - lo[k0], ws.voxel_m, atol=1e-12)
+    assert np.any(np.prod(hi - lo, axis=1) < ws.voxel_m**3 - 1e-12)  # others cut down

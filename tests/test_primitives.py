@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jaxrecon.perception import order
+from jaxrecon.perception.belief import with_unobserved
 from jaxrecon.planning.primitives import Planner, ReconstructConfig, rearrange, reconstruct
 from sims.instances import Instance, ObjectSpec
 from sims.world import World
@@ -103,7 +104,7 @@ def test_refuses_a_target_whose_extraction_sweep_meets_unrevealed_space(scene):
     c = ws.centres_np()
     block = (c[..., 0] < 0.02) & (np.abs(c[..., 1]) < 0.015) & (np.abs(c[..., 2] - 0.06) < 0.015)
     assert block.sum() > 0
-    edited = dataclasses.replace(b, net_occluded=b.net_occluded | jnp.asarray(block))
+    edited = with_unobserved(b, block)
     n = world.audit.motions
     r = reconstruct(dataclasses.replace(ctx, belief=edited), 0)
     assert r.status == "refused" and "never-observed-free" in r.reason, r.reason

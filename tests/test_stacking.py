@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxrecon.perception import PerceptionConfig, init_belief, perceive, volumes
+from jaxrecon.perception.belief import with_unobserved
 from jaxrecon.planning.stacking import footprint, lift_sweep_problem
 from jaxrecon.polygons import convex_hull_2d, convex_polygons_overlap
 from sims.instances import Instance, ObjectSpec
@@ -208,9 +209,9 @@ def _with_unseen(b, pts_world: np.ndarray):
     ws = b.config.workspace
     idx = np.floor((pts_world - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
     assert np.all((idx >= 0) & (idx < np.asarray(ws.shape)))
-    net = np.array(b.net_occluded)
-    net[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    return dataclasses.replace(b, net_occluded=jnp.asarray(net))
+    mask = np.zeros(ws.shape, bool)
+    mask[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    return with_unobserved(b, mask)
 
 
 def _lifted_band(b, x_m: float, lift_m: float = 0.02) -> np.ndarray:

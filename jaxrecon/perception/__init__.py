@@ -10,7 +10,7 @@ Modules: :mod:`occlusion` (workspace voxels), :mod:`tsdf` (object models), :mod:
 volumes, occlusion spaces), :mod:`update` (one step), :mod:`belief` (state and settings).
 """
 
-from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
+from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief, with_unobserved
 from jaxrecon.perception.update import grasp_offset, perceive
 
-__all__ = ["Belief", "PerceptionConfig", "grasp_offset", "init_belief", "perceive"]
+__all__ = ["Belief", "PerceptionConfig", "grasp_offset", "init_belief", "perceive", "with_unobserved"]

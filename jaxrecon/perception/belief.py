@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxrecon.env import CameraInfo, ShelfGeometry
+from jaxrecon.env import CameraInfo, ShapeError, ShelfGeometry
 from jaxrecon.perception import convexity, occlusion, order, tsdf
 from jaxrecon.perception.grid import VoxelGrid
 
@@ -71,6 +71,14 @@ class PerceptionConfig:
     min_gap_m: float = 0.01
     prism_objects: bool = True
 
+    @property
+    def fine_workspace(self) -> VoxelGrid:
+        """The workspace grid halved: the same box in voxels of half the edge (8 per workspace voxel; fine voxel
+        ``(2i + a, 2j + b, 2k + c)`` lies in workspace voxel ``(i, j, k)`` for a, b, c in {0, 1}), on which
+        :attr:`Belief.net_occluded_fine` records free space."""
+        ws = self.workspace
+        return VoxelGrid(ws.origin_m, ws.voxel_m / 2, tuple(2 * n for n in ws.shape))
+
     @staticmethod
     def for_shelf(
         shelf: ShelfGeometry, voxel_m: float = 0.01, camera: CameraInfo | None = None, **overrides
@@ -97,6 +105,11 @@ class Belief:
 
     Attributes:
       net_occluded: (X, Y, Z) bool workspace voxels never observed free (occupied or occluded).
+      net_occluded_fine: (2X, 2Y, 2Z) bool voxels of :attr:`PerceptionConfig.fine_workspace` never observed free
+        (with half ``free_margin_m``: by default half their diagonal). A workspace voxel never observed free whole
+        can still have been seen free in parts: the thin space in front of a curved face, whose voxels' centres lie
+        within the free margin of the surface. Only the sweep checks read it (:mod:`jaxrecon.planning.sweep`), and
+        only inside ``net_occluded`` (a fine voxel counts as free when it or its workspace voxel was seen free).
       occluder: (X, Y, Z) int32 object whose surface each voxel lay behind in the latest frame, else -1.
       models: per-object TSDF models (slot i models label i).
       status: per-object statuses (seen, revealed, reconstructed, pixels).
@@ -108,6 +121,7 @@ class Belief:
     """
 
     net_occluded: jax.Array
+    net_occluded_fine: jax.Array
     occluder: jax.Array
     models: tsdf.ObjectModels
     status: order.ObjectStatus
@@ -124,6 +138,7 @@ def init_belief(config: PerceptionConfig) -> Belief:
     false = jnp.zeros(n, dtype=bool)
     return Belief(
         net_occluded=occlusion.initial_net_occlusion(config.workspace),
+        net_occluded_fine=occlusion.initial_net_occlusion(config.fine_workspace),
         occluder=jnp.full(config.workspace.shape, occlusion.NO_OCCLUDER, jnp.int32),
         models=tsdf.init_models(n, config.object_grid, config.trunc_m, config.max_weight),
         status=order.ObjectStatus.empty(n),
@@ -132,4 +147,23 @@ def init_belief(config: PerceptionConfig) -> Belief:
         flags=order.UncertaintyFlags(robot=false, no_return=false, border=false, shelf=false, tie=false),
         frames=jnp.zeros((), jnp.int32),
         config=config,
+    )
+
+
+def with_unobserved(belief: Belief, mask_ws) -> Belief:
+    """``belief`` with the workspace voxels of ``mask_ws`` ((X, Y, Z) bool) never observed free, on both records
+    (:attr:`Belief.net_occluded` and, whole, their fine voxels in :attr:`Belief.net_occluded_fine`): a what-if
+    belief, e.g. to test what a check does with space hidden there.
+
+    Raises:
+      ShapeError: ``mask_ws`` is not a bool mask of the workspace's shape.
+    """
+    mask = jnp.asarray(mask_ws)
+    if mask.shape != belief.config.workspace.shape or mask.dtype != jnp.bool_:
+        raise ShapeError(
+            f"mask_ws: expected a bool mask of shape {belief.config.workspace.shape}, got {mask.dtype} {mask.shape}"
+        )
+    fine = jnp.repeat(jnp.repeat(jnp.repeat(mask, 2, 0), 2, 1), 2, 2)
+    return dataclasses.replace(
+        belief, net_occluded=belief.net_occluded | mask, net_occluded_fine=belief.net_occluded_fine | fine
     )

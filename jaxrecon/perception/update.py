@@ -183,6 +183,8 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
 
     occluded_now, occluder = occlusion._occlusion_now(cfg.workspace, camera, depth_m, seg, cfg.free_margin_m)
     net = belief.net_occluded & occluded_now
+    fine = cfg.fine_workspace
+    fine_now, _ = occlusion._occlusion_now(fine, camera, depth_m, seg, cfg.free_margin_m / 2)
     support = order._support(
         depth_m, seg, camera.K, camera.T_cam_world, floor_z_m=cfg.floor_z_m, tol_m=order.SUPPORT_TOL_M
     )
@@ -198,6 +200,7 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
     return dataclasses.replace(
         belief,
         net_occluded=net,
+        net_occluded_fine=belief.net_occluded_fine & fine_now,
         occluder=occluder,
         models=models,
         status=status,

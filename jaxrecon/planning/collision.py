@@ -15,7 +15,8 @@ A configuration is in collision if any of these holds (each part reported separa
   cubes is below ``radius + margin_m + s / 2``, so the whole capsule, not only its samples, keeps the margin.
   The kernel bounds that distance from below (:mod:`distance`); the configurations it finds colliding are
   decided again by the exact distance of the samples it flags (float64, :class:`collision_np.ExactCubes`), an
-  object's cube by the box of its object voxels' part in it (:mod:`obstacle_boxes`).
+  object's cube by the box of its object voxels' part in it, a never-observed-free cube by the box of its fine
+  voxels never observed free (``Belief.net_occluded_fine``; :mod:`obstacle_boxes`).
   Space outside the workspace grid (outside the shelf interior) holds no belief obstacle; the shelf itself is
   the first part.
 * ``held``: with ``held_slot`` set, that object's conservative voxels (``volumes.conservative_in_shelf``,
@@ -59,7 +60,7 @@ from jaxrecon.env import RobotInfo, ShapeError, ShelfGeometry
 from jaxrecon.perception import footprint, volumes
 from jaxrecon.perception.belief import Belief
 from jaxrecon.perception.grid import VoxelGrid
-from jaxrecon.planning import collision_np, distance, obstacle_boxes
+from jaxrecon.planning import collision_np, distance, obstacle_boxes, sweep
 from jaxrecon.planning.collision_np import FAST_SLACK_M  # noqa: F401 (re-exported)
 from jaxrecon.planning.cover import cylinder_cover
 
@@ -330,6 +331,7 @@ class BeliefCollisionChecker:
         own_ws = volumes.plausible_in_workspace(belief, exact=False)  # exempted own space: the wide cover
         if held_slot is not None:
             net = net & ~own_ws[int(held_slot)]
+        net_fine = sweep.fine_hidden(belief, net, self.floor_band_m)  # the exact stage's boxes of hidden cubes
         others = np.any(cons_ws & keep[:, None, None, None], axis=0)
         if self._boxes is None or self._boxes.workspace != ws:
             self._boxes = obstacle_boxes.ObjectBoxes(ws)
@@ -356,7 +358,7 @@ class BeliefCollisionChecker:
         self._held_cap_m = None
         if held_slot is not None:  # at half the workspace voxel: the held check's distance bound is twice as tight
             held_obstacles = (net | others | target) & (True if held_exempt is None else ~held_exempt)
-            self._held_exact = self._boxes.exact(held_obstacles, net, belief.models, cons, with_target)
+            self._held_exact = self._boxes.exact(held_obstacles, net, net_fine, belief.models, cons, with_target)
             fine = VoxelGrid(
                 ws.origin_m, ws.voxel_m / HELD_FIELD_REFINE, tuple(n * HELD_FIELD_REFINE for n in ws.shape)
             )
@@ -380,11 +382,14 @@ class BeliefCollisionChecker:
                 near = near <= self.touch_m
             self._zone_mask = (net & ~near) | (others & ~behind)
             self._zone_field = self.fields.build(self._zone_mask, ws, pad, cap)
-        full_exact = self._boxes.exact(self._full_mask, net, belief.models, cons, with_target)
+        full_exact = self._boxes.exact(self._full_mask, net, net_fine, belief.models, cons, with_target)
         if self._zone_mask is self._full_mask:  # no shield: the cup zone's obstacles are the full ones
             self._exact = (full_exact, full_exact)
         else:
-            self._exact = (full_exact, self._boxes.exact(self._zone_mask, net & ~near, belief.models, cons, kept))
+            self._exact = (
+                full_exact,
+                self._boxes.exact(self._zone_mask, net & ~near, net_fine, belief.models, cons, kept),
+            )
         self._held = None
         self._fast = None
         self._np_fields_cache = None

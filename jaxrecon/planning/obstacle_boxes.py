@@ -11,7 +11,8 @@ near a cube by a box inside it that still holds every point of the object voxels
   ``h * sum_k |R_ak|`` per world axis ``a``), grown by the cover's float slack;
 * per workspace cube, the union over the included objects' voxels of those boxes clipped to the cube (a box:
   lowest lows, highest highs);
-* cubes that are obstacles for another reason (never observed free) stay whole.
+* cubes never observed free stand for the bounding box of their fine voxels never observed free
+  (``Belief.net_occluded_fine``, :func:`hidden_boxes`); without the fine record they stay whole.
 
 Every point of an included object voxel lies in its bounding box, and the part inside a cube lies in the clipped
 box, so the exact distance to the boxes is never more than the distance to the object voxels it stands for.
@@ -63,6 +64,29 @@ def slot_boxes(models: ObjectModels, mask: np.ndarray, slot: int, workspace: Vox
     return cubes, np.minimum.reduceat(lows[order], first), np.maximum.reduceat(highs[order], first)
 
 
+def hidden_boxes(hidden: np.ndarray, hidden_fine: np.ndarray, workspace: VoxelGrid):
+    """The boxes of never-observed-free cubes: per cube of ``hidden`` ((X, Y, Z) bool) with a fine voxel in
+    ``hidden_fine`` ((2X, 2Y, 2Z) bool, the fine voxels never observed free: ``sweep.fine_hidden``), the bounding box
+    of those fine voxels (the whole cube when all 8 are); a cube none of whose fine voxels is hidden has none (it was
+    seen free in parts that cover it). (distinct flat cube indices (M,) int64, lows (M, 3), highs (M, 3)), metres,
+    as :func:`slot_boxes`."""
+    X, Y, Z = workspace.shape
+    f = np.asarray(hidden_fine, bool).reshape(X, 2, Y, 2, Z, 2) & np.asarray(hidden, bool)[:, None, :, None, :, None]
+    # Per axis, whether a hidden fine voxel lies in the cube's lower half (index 0) or upper half (index 1).
+    halves = [
+        [f[:, k].any(axis=(2, 4)) for k in (0, 1)],
+        [f[:, :, :, k].any(axis=(1, 4)) for k in (0, 1)],
+        [f[:, :, :, :, :, k].any(axis=(1, 3)) for k in (0, 1)],
+    ]
+    cubes = np.argwhere(halves[0][0] | halves[0][1])
+    v = workspace.voxel_m
+    cube_lo = np.asarray(workspace.origin_m) + cubes * v
+    low = np.stack([np.where(h[0][tuple(cubes.T)], 0.0, 0.5) for h in halves], axis=1)
+    high = np.stack([np.where(h[1][tuple(cubes.T)], 1.0, 0.5) for h in halves], axis=1)
+    flat = np.ravel_multi_index(cubes.T, workspace.shape).astype(np.int64)
+    return flat, cube_lo + low * v, cube_lo + high * v
+
+
 def cube_boxes(parts, whole: np.ndarray, workspace: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
     """Per workspace cube, the box that stands for it in the exact stage: ((X, Y, Z, 3) lows, highs), metres.
 
@@ -100,9 +124,16 @@ class ObjectBoxes:
             out.append(self._cache.get(key, lambda s=int(s): slot_boxes(models, masks[s], s, self.workspace)))
         return out
 
-    def exact(self, mask: np.ndarray, whole: np.ndarray, models: ObjectModels, masks: np.ndarray, slots):
-        """:class:`collision_np.ExactCubes` of the obstacle ``mask`` (X, Y, Z): its cubes in ``whole`` whole, the
-        others by the boxes of the objects ``slots`` (``masks`` (n_max, X, Y, Z) their object-grid volumes)."""
+    def exact(self, mask: np.ndarray, hidden: np.ndarray, hidden_fine, models: ObjectModels, masks: np.ndarray, slots):
+        """:class:`collision_np.ExactCubes` of the obstacle ``mask`` (X, Y, Z): its cubes in ``hidden`` (never
+        observed free) by the boxes of their fine voxels in ``hidden_fine`` ((2X, 2Y, 2Z) bool; None: whole,
+        :func:`hidden_boxes`), and by the boxes of the objects ``slots`` (``masks`` (n_max, X, Y, Z) their
+        object-grid volumes); a cube in both, by the union of its boxes."""
         ws = self.workspace
-        boxes = cube_boxes(self.parts(models, masks, slots), np.asarray(whole) & np.asarray(mask), ws)
+        hidden = np.asarray(hidden) & np.asarray(mask)
+        parts = self.parts(models, masks, slots)
+        if hidden_fine is None:
+            boxes = cube_boxes(parts, hidden, ws)
+        else:
+            boxes = cube_boxes([*parts, hidden_boxes(hidden, hidden_fine, ws)], np.zeros(ws.shape, bool), ws)
         return collision_np.ExactCubes(mask, ws.origin_m, ws.voxel_m, boxes)

@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import math
 import time
 
 import jax
@@ -60,11 +59,13 @@ from jaxrecon.env import Environment, ScenePriors
 from jaxrecon.perception import footprint, order, volumes
 from jaxrecon.perception.belief import Belief, PerceptionConfig, init_belief
 from jaxrecon.perception.update import perceive
-from jaxrecon.planning import condition
+from jaxrecon.planning import condition, sweep
 from jaxrecon.planning import placement as placements
 from jaxrecon.planning.collision import BeliefCollisionChecker
 from jaxrecon.planning.kinematics import RobotKinematics
 from jaxrecon.planning.motion import MotionPlanner, to_motion
+from jaxrecon.planning.sweep import slot_points
+from jaxrecon.planning.sweep import ws_lookup as _ws_lookup
 
 #: Tool horizontal, pointing into the shelf (+x world): tcp z = +x, tcp y = +y, tcp x = -z.
 R_INTO_SHELF = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -237,13 +238,6 @@ class Planner:
 # ---------------------------------------------------------------------------------------------- geometry
 
 
-def slot_points(belief: Belief, slot: int, mask: np.ndarray, T_world_grid=None) -> np.ndarray:
-    """(N, 3) world centres of a slot's marked grid voxels (at ``T_world_grid``, default its belief pose)."""
-    T = np.asarray(belief.models.T_world_grid, np.float64)[slot] if T_world_grid is None else T_world_grid
-    T = np.asarray(T, np.float64)
-    return belief.models.grid.centres_np()[np.asarray(mask)] @ T[:3, :3].T + T[:3, 3]
-
-
 #: The grasp point stands this far in front of the observed footprint's front-most point, metres: the true front
 #: may lie ahead of it by the pixel sampling of a curved face (a 1.5 cm cylinder seen at 7 mm pixels: 0.4 mm)
 #: and the footprint's direction sampling (0.26 mm for an 11 cm object, :mod:`jaxrecon.perception.footprint`).
@@ -309,17 +303,6 @@ def workspace_cons(belief: Belief, masks=None, exact: bool = True) -> np.ndarray
     return volumes.cover_slots(belief, masks, exact)
 
 
-def _ws_lookup(belief: Belief, mask_ws: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """(N,) bool: the workspace voxel of each point is marked (points outside the workspace: False)."""
-    ws = belief.config.workspace
-    idx = np.floor((pts - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
-    inside = np.all((idx >= 0) & (idx < np.asarray(ws.shape)), axis=1)
-    out = np.zeros(len(pts), bool)
-    i = idx[inside]
-    out[inside] = mask_ws[i[:, 0], i[:, 1], i[:, 2]]
-    return out
-
-
 def dilate_mask(mask: np.ndarray, r: int) -> np.ndarray:
     """``mask`` (any shape, bool) grown by ``r`` voxels along each axis in turn (a cube of side 2r + 1), without
     wrapping around the array's edges (a wrap would carry the back wall's unseen shell to the opening)."""
@@ -364,8 +347,9 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     corners, a hair inside: two axis-aligned cubes of one size overlap iff a corner of one lies in the other; other
     grids are the same size) nor a never-observed-free workspace voxel outside the object's own rest volume (looked
     up at the cube's 8 corners; the floor band cleared as in :func:`volumes.floor_cleared` with ``floor_band_m``, an
-    assumption). Along these two lines the held checker relies on this check for the held volume against belief
-    obstacles (module docs).
+    assumption) where it also meets one of the voxel's fine voxels never observed free (:mod:`sweep`: the fine
+    record sees the thin space in front of a curved face free). Along these two lines the held checker relies on
+    this check for the held volume against belief obstacles (module docs).
     """
     vols = volumes.plausible_volumes(belief)
     vols[slot] |= condition.possible_hidden(belief, slot)  # a general shape's unverified rows are swept too
@@ -376,69 +360,8 @@ def extraction_hits(belief: Belief, slot: int, lift_m: float, floor_band_m: floa
     net = np.asarray(volumes.floor_cleared(belief.net_occluded, floor_band_m, ws.voxel_m)) & ~rest_ws
     front = volumes.observed_front_index(belief, slot)
     if front is None:  # a turned grid: its rows are not along the pull; sweep cube by cube
-        return _extraction_hits_cubes(belief, slot, lift_m, vols, net)
-    return _extraction_hits_rows(belief, slot, lift_m, vols, net, front)
-
-
-def _extraction_hits_rows(belief: Belief, slot: int, lift_m: float, vols, net, front) -> tuple[list, int, str]:
-    """:func:`extraction_hits` for a grid aligned with the world, by rows: the pulled cubes of a grid row (y, z)
-    of the lifted volume that leave the row's own space form one box, x below ``U = max_k min(front_x + v,
-    x_k)`` (``x_k`` the row's voxel centres, ``front_x`` the low face of its front voxel; the pull starts half a
-    voxel out and continues past the opening), as wide and high as the row's voxels. An obstacle cube (another
-    object's plausible voxel, or a never-observed-free workspace voxel ``net``) is met when it overlaps a box."""
-    m, ws = belief.models, belief.config.workspace
-    g = m.grid
-    v, h = g.voxel_m, g.voxel_m / 2
-    T = np.asarray(m.T_world_grid, np.float64)[slot]
-    o = np.asarray(g.origin_m) + T[:3, 3]  # the grid's low corner in the world
-    ids = np.argwhere(vols[slot])
-    x_k = o[0] + (ids[:, 0] + 0.5) * v
-    fx = np.where(front[ids[:, 1], ids[:, 2]] < g.shape[0], o[0] + front[ids[:, 1], ids[:, 2]] * v, np.inf)
-    upper = np.full(g.shape[1:], -np.inf)
-    np.maximum.at(upper, (ids[:, 1], ids[:, 2]), np.minimum(fx + v, x_k))
-    y0, z0 = o[1], o[2] + lift_m  # row (iy, iz) spans y0 + [iy, iy + 1] v, z0 + [iz, iz + 1] v
-
-    def meets(centres: np.ndarray, half_c: float) -> np.ndarray:
-        """(N,) bool: the cubes (centres (N, 3), half side ``half_c``) that overlap some row's box."""
-        reach = h + half_c - 1e-3 * h  # a hair inside, as the cube corners of the other path
-        out = np.zeros(len(centres), bool)
-        span = int(math.ceil(reach / v)) + 1
-        cy = np.floor((centres[:, 1] - y0) / v).astype(int)
-        cz = np.floor((centres[:, 2] - z0) / v).astype(int)
-        for dy in range(-span, span + 1):
-            for dz in range(-span, span + 1):
-                iy, iz = cy + dy, cz + dz
-                ok = (iy >= 0) & (iy < g.shape[1]) & (iz >= 0) & (iz < g.shape[2])
-                ok &= np.abs(centres[:, 1] - (y0 + (iy + 0.5) * v)) < reach
-                ok &= np.abs(centres[:, 2] - (z0 + (iz + 0.5) * v)) < reach
-                u = np.where(ok, upper[np.clip(iy, 0, g.shape[1] - 1), np.clip(iz, 0, g.shape[2] - 1)], -np.inf)
-                out |= centres[:, 0] - half_c + 1e-3 * h < u
-        return out
-
-    active = np.flatnonzero(np.asarray(m.label) >= 0)
-    hit = [int(j) for j in active if j != slot and meets(slot_points(belief, int(j), vols[j]), h).any()]
-    hidden = int(meets(ws.centres_np()[net], ws.voxel_m / 2).sum())
-    return hit, hidden, ""
-
-
-def _extraction_hits_cubes(belief: Belief, slot: int, lift_m: float, vols, net) -> tuple[list, int, str]:
-    """:func:`extraction_hits` cube by cube (any grid pose): the lifted volume's voxels swept as cubes in steps of
-    half a voxel along -x until out of the shelf, each looked up at its 8 corners (no own-space exemption)."""
-    m = belief.models
-    v = m.grid.voxel_m
-    half = v / 2
-    pts = slot_points(belief, slot, vols[slot])
-    pulls = np.arange(half, float(pts[:, 0].max() + half) + half, half)
-    if len(pulls) == 0:  # already out of the shelf
-        return [], 0, ""
-    lifted = pts + [0.0, 0.0, lift_m]
-    swept = np.concatenate([lifted - [dx, 0.0, 0.0] for dx in pulls])  # (M, 3) centres of the pulled cubes
-    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
-    corners = swept[:, None, :] + half * signs[None] * (1 - 1e-3)  # corners a hair inside (float32 poses)
-    active = np.flatnonzero(np.asarray(m.label) >= 0)
-    hit = [int(j) for j in active if j != slot and _meets(belief, int(j), vols[j], corners)]
-    hidden = _ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
-    return hit, int(hidden.sum()), ""
+        return sweep.hits_by_cubes(belief, slot, lift_m, vols, net, floor_band_m)
+    return sweep.hits_by_rows(belief, slot, lift_m, vols, net, front, floor_band_m)
 
 
 def with_grasp_cuts(belief: Belief, slot: int, max_depth_m: float) -> Belief:
@@ -446,33 +369,6 @@ def with_grasp_cuts(belief: Belief, slot: int, max_depth_m: float) -> Belief:
     with the object-depth prior ``max_depth_m`` (unchanged when it has no observed surface)."""
     face = grasp_point(belief, slot)
     return belief if face is None else mark_outside_empty(belief, slot, face[0], max_depth_m)
-
-
-def _meets(belief: Belief, slot: int, mask: np.ndarray, corners: np.ndarray) -> bool:
-    """Whether any cube, given by its 8 corners (M, 8, 3) world metres, has a corner in a ``mask`` voxel of
-    ``slot``'s grid (cubes outside the grid's bounds are skipped first)."""
-    g = belief.models.grid
-    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
-    lo = np.asarray(g.origin_m)
-    hi = lo + np.asarray(g.shape) * g.voxel_m
-    local_c = (corners.mean(axis=1) - T[:3, 3]) @ T[:3, :3]
-    near = np.all((local_c > lo - g.voxel_m) & (local_c < hi + g.voxel_m), axis=1)
-    if not near.any():
-        return False
-    return bool(_grid_lookup(belief, slot, mask, corners[near].reshape(-1, 3)).any())
-
-
-def _grid_lookup(belief: Belief, slot: int, mask: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """(N,) bool: the ``slot`` grid voxel holding each world point (N, 3) is marked in ``mask`` (outside: False)."""
-    g = belief.models.grid
-    T = np.asarray(belief.models.T_world_grid, np.float64)[slot]
-    local = (pts - T[:3, 3]) @ T[:3, :3]
-    idx = np.floor((local - np.asarray(g.origin_m)) / g.voxel_m).astype(int)
-    inside = np.all((idx >= 0) & (idx < np.asarray(g.shape)), axis=1)
-    out = np.zeros(len(pts), bool)
-    k = idx[inside]
-    out[inside] = np.asarray(mask)[k[:, 0], k[:, 1], k[:, 2]]
-    return out
 
 
 def rest_problem(belief: Belief, slot: int, T_world_grid: np.ndarray, floor_band_m: float = 0.0) -> str:

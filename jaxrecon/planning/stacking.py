@@ -37,7 +37,7 @@ import numpy as np
 from jaxrecon.perception import convexity, volumes
 from jaxrecon.perception import footprint as observed
 from jaxrecon.perception.belief import Belief
-from jaxrecon.planning import primitives
+from jaxrecon.planning import primitives, sweep
 from jaxrecon.polygons import convex_hull_2d, convex_polygons_overlap
 
 #: Observed footprints may overlap by this much before the check calls it stacking, metres (the kept points
@@ -107,11 +107,11 @@ def lift_sweep_problem(belief: Belief, slot: int, lift_m: float, slide_m: float 
     signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
     corners = pts[:, None, :] + half * signs[None]
     active = np.flatnonzero(np.asarray(belief.models.label) >= 0)
-    hit = [int(j) for j in active if j != slot and primitives._meets(belief, int(j), vols[j], corners)]
+    hit = [int(j) for j in active if j != slot and sweep.meets_cubes(belief, int(j), vols[j], corners)]
     if hit:
         return f"the voxels swept by the lift of object {slot} meet objects {hit}"
     net = np.asarray(belief.net_occluded) & ~primitives.workspace_cons(belief, exact=False)[slot]
-    hidden = primitives._ws_lookup(belief, net, corners.reshape(-1, 3)).reshape(-1, 8).any(axis=1)
+    hidden = sweep.hidden_cubes(belief, net, corners)
     if hidden.any():
         return f"{int(hidden.sum())} of {len(pts)} voxels swept by the lift meet never-observed-free space"
     return ""
