@@ -78,3 +78,35 @@ def test_ours_reconstructs_every_object_of_5_1_1_without_collisions(paper):
     assert r.n_reconstructed == 5 and r.remaining_occluded_m3 == 0.0
     assert r.actions >= 5 and set(r.timings_s) == set(TIMING_KEYS) and set(r.calls) == set(TIMING_KEYS)
     assert sum(line.startswith("reconstruct(") and ": ok" in line for line in lines) == 5
+
+
+def test_a_failure_streak_with_occlusion_left_tries_a_reveal_move_before_failing(paper, monkeypatch):
+    """When every queued candidate has failed its tries but occluded space is left, a reveal move is tried first
+    (it may shrink the hidden objects' volumes and open floor): one that moves something starts a new streak, one
+    that moves nothing ends the run as before."""
+    from jaxrecon.algorithms import monotone
+    from jaxrecon.planning.primitives import PrimitiveResult
+    from sims.instances import Instance, ObjectSpec
+
+    front = ObjectSpec("box", (0.06, 0.0, 0.046), 0.0, size=(0.05, 0.05, 0.09))
+    behind = ObjectSpec("box", (0.26, 0.03, 0.076), 0.0, size=(0.06, 0.06, 0.15))  # partly hidden behind it
+    calls = []
+
+    def failing_rearrange(ctx, i, cfg=None):
+        calls.append("rearrange")
+        return PrimitiveResult("failed", "no room", ctx.belief, {"total": 0.0})
+
+    def reveal(ctx, tally, say):
+        calls.append("reveal")
+        return calls.count("reveal") == 1  # the first moves something, the second nothing
+
+    monkeypatch.setattr(monotone, "rearrange", failing_rearrange)
+    monkeypatch.setattr(monotone, "_reveal", reveal)
+    instance = Instance(name="streak", n_objects=2, level=1, objects=(front, behind))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        assert not monotone._nothing_hidden(ctx)
+        r = monotone.run(world, seed=0, ctx=ctx)
+    streak = ["rearrange"] * monotone.ATTEMPTS  # one revealed candidate, the front box
+    assert calls == streak + ["reveal"] + streak + ["reveal"]
+    assert not r.success and r.failure_reason.startswith("every remaining candidate failed"), r.failure_reason

@@ -13,7 +13,7 @@ import pytest
 from jaxrecon.perception import order
 from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.planning.primitives import Planner, rearrange, reconstruct, slot_points
-from jaxrecon.planning.reach import reachable_placements
+from jaxrecon.planning.reach import meetable, reachable_placements, top_m
 from jaxrecon.planning.rearrange import RearrangeConfig, blockers, sweep_and_cone
 from sims.geometry import points_inside
 from sims.instances import Instance, ObjectSpec
@@ -102,7 +102,8 @@ def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_fro
         b, net_occluded=volumes.floor_cleared(b.net_occluded, ctx.floor_band_m, b.config.workspace.voxel_m)
     )
     kw = dict(wall_margin_m=cfg.wall_margin_m, clearance_m=cfg.clearance_m)
-    cmap = np.asarray(placement.collision_map(cleared, 0, sweep | cone, **kw))
+    region = meetable(b, 0, sweep | cone, cfg.clearance_m)  # the part of the region object 0 can meet
+    cmap = np.asarray(placement.collision_map(cleared, 0, region, **kw))
     lane = np.asarray(placement.collision_map(cleared, 0, None, **kw))
     kernels = np.asarray(placement.footprints(b.models, 0, np.asarray(cfg.yaws), masks=volumes.plausible_volumes(b)))
     c = (kernels.shape[1] - 1) // 2
@@ -120,8 +121,8 @@ def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_fro
     for k, i, j in cells[rng.choice(len(cells), size=min(25, len(cells)), replace=False)]:
         assert not covers_blocked(cmap, k, i, j, True)
         assert not any(covers_blocked(lane, k, i2, j, False) for i2 in range(-c - 1, i))
-    # No free placement puts the reference point on a column of the avoided region.
-    assert not np.any(free & (sweep | cone).any(axis=2)[None])
+    # No free placement puts the reference point on a column of the avoided region (of the part it can meet).
+    assert not np.any(free & region.any(axis=2)[None])
     # A slab across part of the opening: avoided, the push may cross it; as an obstacle, it blocks the push too,
     # so fewer placements (those behind it are lost), each one of the others.
     slab = np.zeros_like(sweep)
@@ -133,6 +134,30 @@ def test_reachable_placements_avoid_the_region_and_can_be_pushed_in_from_the_fro
     lost = np.argwhere(crossed & ~blocked)
     for k, i, j in lost[rng.choice(len(lost), size=min(10, len(lost)), replace=False)]:  # each: its push meets it
         assert any(covers_blocked(slab_map, k, i2, j, False) for i2 in range(-c - 1, i))
+
+
+def test_only_the_part_of_the_avoided_region_an_object_can_meet_blocks_its_placement(scene):
+    """A placed object stands on the floor and reaches no higher than its top: a region over the whole floor wholly
+    above its top plus the clearance blocks none of its placements (the same as nothing avoided), while the layer
+    just below that height blocks every one; as an obstacle (space that is not free) the high region still blocks
+    every column."""
+    _, ctx = scene
+    b = ctx.belief
+    cfg = RearrangeConfig()
+    ws = b.config.workspace
+    bottoms = ws.origin_m[2] + np.arange(ws.shape[2]) * ws.voxel_m  # (Z,) layer bottoms, metres
+    limit = top_m(b, 0) + cfg.clearance_m
+    assert 0.09 < top_m(b, 0) < 0.12  # the 9 cm box's top, with the volume's slack
+    none = np.zeros(ws.shape, bool)
+    free = reachable_placements(b, 0, none, cfg, ctx.floor_band_m)
+    assert free.any()
+    above = np.broadcast_to(bottoms >= limit, ws.shape).copy()
+    assert above.any() and not meetable(b, 0, above, cfg.clearance_m).any()
+    np.testing.assert_array_equal(reachable_placements(b, 0, above, cfg, ctx.floor_band_m), free)
+    just_below = np.broadcast_to(bottoms == bottoms[bottoms < limit].max(), ws.shape).copy()
+    np.testing.assert_array_equal(meetable(b, 0, just_below, cfg.clearance_m), just_below)
+    assert not reachable_placements(b, 0, just_below, cfg, ctx.floor_band_m).any()
+    assert not reachable_placements(b, 0, none, cfg, ctx.floor_band_m, obstacles=above).any()
 
 
 def _cons(b):

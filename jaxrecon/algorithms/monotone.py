@@ -6,15 +6,17 @@ head ``i`` is tried: ``rearrange(i)`` (move reconstructed blockers of its sweep 
 ``reconstruct(i)``. On failure ``i`` goes to the back of the queue and the failure count N_F grows; on success
 N_F is reset. When N_F reaches :data:`ATTEMPTS` times the queue's length (every remaining candidate failed
 since the last success, each given :data:`ATTEMPTS` tries: the primitives sample IK seeds, placements and
-plans, so a second try can succeed where the first did not) the run fails. Perception runs after every action
-(inside the primitives). When the queue is empty but occluded space is left (objects put back hide their
+plans, so a second try can succeed where the first did not) the run fails, unless occluded space is left and a
+reveal move (below, within the same :data:`VIS_MOVES`) moves something: revealing the hidden objects shrinks their
+volumes, which may open the floor a candidate's blockers need, so N_F is reset then. Perception runs after every
+action (inside the primitives). When the queue is empty but occluded space is left (objects put back hide their
 own former place from the views made while they were held, or objects jointly hide another), up to
 :data:`VIS_MOVES` moves of reconstructed objects reveal it (the paper's vis_rearrange: the objects in front of a
 partly revealed one, else the move that reveals the most, by the greedy baseline's estimate), and the queue is
 refilled from what they reveal. The algorithm does not know how many objects there
 are: it succeeds when no known object is unreconstructed and no occluded space that could hide an object is
 left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs an object or
-counts a failure, and a failure streak ends the run.
+counts a failure, and a failure streak ends the run (a reveal move resets it at most :data:`VIS_MOVES` times).
 """
 
 from __future__ import annotations
@@ -159,9 +161,10 @@ def run(
     failures = vis_moves = 0
     reason = ""
     # Each pass reconstructs an object or counts a failure; a streak of ATTEMPTS * len(queue) failures ends the
-    # run, and at most n_max objects are ever reconstructed: the loop is bounded by n_max * (A * n_max + 1) passes.
+    # run unless a reveal move (at most VIS_MOVES in all) starts a new streak, and at most n_max objects are ever
+    # reconstructed: the loop is bounded by (n_max + VIS_MOVES) * (A * n_max + 1) passes.
     n_max = ctx.belief.config.n_max
-    for _ in range(n_max * (ATTEMPTS * n_max + 1) + VIS_MOVES):
+    for _ in range((n_max + VIS_MOVES) * (ATTEMPTS * n_max + 1)):
         codes = np.asarray(order.status_codes(ctx.belief.status))
         queue = [j for j in queue if codes[j] == order.REVEALED]
         queue += [int(j) for j in np.flatnonzero(codes == order.REVEALED) if int(j) not in queue]
@@ -196,6 +199,16 @@ def run(
         else:
             failures += 1
             queue = queue[1:] + [i]
+            if failures >= ATTEMPTS * len(queue) and vis_moves < VIS_MOVES and not _nothing_hidden(ctx):
+                # Every candidate failed, but occlusion is left: revealing it shrinks the hidden objects' volumes,
+                # which may open the floor the candidates' blockers need (the vis_rearrange of an empty queue).
+                vis_moves += 1
+                if _reveal(ctx, tally, say):
+                    failures = 0
+                    continue
+                if ctx.held_slot is not None:
+                    reason = f"the robot still holds object {ctx.held_slot} after a failed recovery"
+                    break
             if failures >= ATTEMPTS * len(queue):
                 reason = f"every remaining candidate failed since the last success: {queue}; last: {r.reason}"
                 break

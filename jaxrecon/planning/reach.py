@@ -7,6 +7,12 @@ no placement is reachable at the object's lift, it may be carried in higher, ove
 (:func:`carry_heights`). The placement search of :mod:`jaxrecon.planning.rearrange` samples from these sets;
 every motion it then plans is checked densely like any other. ``cfg`` is a ``rearrange.RearrangeConfig`` (its
 yaws, clearances and lift).
+
+The region a placed object must keep out of (``avoid``: the next target's sweep volume, vision cone and volume) is
+cut to the part the object can meet where it stands (:func:`meetable`): an object stands on the floor and reaches
+no higher than its top, so the voxels of ``avoid`` wholly above its top plus ``clearance_m`` do not block its
+placement. Everything else (other objects' volumes, never-observed-free space, ``obstacles``, the walls) still
+blocks whole columns.
 """
 
 from __future__ import annotations
@@ -33,7 +39,8 @@ def reachable_placements(
     The collision map blocks every other object's conservative volume, never-observed-free space, ``obstacles``
     (optional (X, Y, Z) workspace mask of further occupied space) and the wall margins, grown by
     ``clearance_m``. The final footprint must also keep out of ``avoid`` ((X, Y, Z) workspace mask: where the
-    placed object must not stay, such as the next target's sweep and vision cone), which the push may cross: it
+    placed object must not stay, such as the next target's sweep and vision cone; only its part that the object
+    can meet standing there blocks, :func:`meetable`), which the push may cross: it
     is space the map already holds free or blocked, and the object only passes through. Cells in front of the
     opening count as free for the push; the final footprint must lie on the floor. ``floor_band_m``: the
     assumption of :func:`volumes.floor_cleared` (the planner's ``floor_band_m``).
@@ -66,6 +73,7 @@ def first_reachable(
             )
         )  # fmt: skip
 
+    avoid = meetable(belief, int(slot), avoid, cfg.clearance_m)
     stay_out = jnp.asarray(avoid) if occupied is None else jnp.stack([jnp.asarray(avoid), occupied])
     cmap = cmap_above(0.0, stay_out)  # where the object may stay; its push may cross ``avoid``
     kernels = placement.footprints(
@@ -97,6 +105,21 @@ def first_reachable(
 def carry_heights(belief: Belief, slot: int, cfg) -> list[float]:
     """The carry heights of ``cfg.carry_m`` (metres above the rest) at which ``slot``'s volume, lifted, keeps
     ``clearance_m`` below the workspace's top (the shelf's ceiling), lowest first."""
+    top, ceiling = top_m(belief, slot), belief.config.workspace.high_m[2]
+    return sorted(h for h in cfg.carry_m if h > cfg.lift_m and top + h + cfg.clearance_m <= ceiling)
+
+
+def top_m(belief: Belief, slot: int) -> float:
+    """The highest point of ``slot``'s conservative volume cut to the shelf (its voxels' tops), world z, metres."""
+    return float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].max()) + belief.models.grid.voxel_m / 2
+
+
+def meetable(belief: Belief, slot: int, mask: np.ndarray, clearance_m: float) -> np.ndarray:
+    """(X, Y, Z) bool: the voxels of ``mask`` ((X, Y, Z) workspace mask) that ``slot``, standing on the floor at its
+    height, can come near: those whose bottom lies below its top (:func:`top_m`) plus ``clearance_m`` metres. The
+    object is set down upright at the height it first stood at (``placement.placed_pose``), its current one up to
+    a set-down's error (about a millimetre, well inside ``clearance_m``), so it reaches no higher anywhere it is
+    placed; a layer only partly below counts whole."""
     ws = belief.config.workspace
-    top_m = float(slot_points(belief, slot, cons_in_shelf(belief, slot))[:, 2].max()) + ws.voxel_m / 2
-    return sorted(h for h in cfg.carry_m if h > cfg.lift_m and top_m + h + cfg.clearance_m <= ws.high_m[2])
+    bottoms = ws.origin_m[2] + np.arange(ws.shape[2]) * ws.voxel_m  # (Z,) voxel layer bottoms, metres
+    return np.asarray(mask) & (bottoms < top_m(belief, slot) + clearance_m)[None, None, :]

@@ -14,7 +14,9 @@ A reconstructed object that meets only the vision cone (not the sweep, not the t
 placement, even after making room, is left where it is when ``RearrangeConfig.keep_cone_blockers`` is set
 (``details["cone_kept"]``): the cone asks for visibility, not safety, so the extraction stays as safe, and the
 occlusion the kept object leaves is revealed later by the algorithm's reveal moves (or the trial ends with it
-reported). All loops are bounded.
+reported). A placed object keeps out only of the part of that region it can meet where it stands
+(:func:`reach.meetable`: the region's voxels wholly above the object's top do not block its placement). All loops
+are bounded.
 """
 
 from __future__ import annotations
