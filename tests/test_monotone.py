@@ -102,6 +102,7 @@ def test_a_failure_streak_with_occlusion_left_tries_a_reveal_move_before_failing
 
     monkeypatch.setattr(monotone, "rearrange", failing_rearrange)
     monkeypatch.setattr(monotone, "_reveal", reveal)
+    monkeypatch.setattr(monotone, "STUCK_MOVES", 2)
     instance = Instance(name="streak", n_objects=2, level=1, objects=(front, behind))
     with World(instance, paper.shelf, paper.camera) as world:
         ctx = Planner.create(world, seed=0)

@@ -7,8 +7,8 @@ head ``i`` is tried: ``rearrange(i)`` (move reconstructed blockers of its sweep 
 N_F is reset. When N_F reaches :data:`ATTEMPTS` times the queue's length (every remaining candidate failed
 since the last success, each given :data:`ATTEMPTS` tries: the primitives sample IK seeds, placements and
 plans, so a second try can succeed where the first did not) the run fails, unless occluded space is left and a
-reveal move (below, within the same :data:`VIS_MOVES`) moves something: revealing the hidden objects shrinks their
-volumes, which may open the floor a candidate's blockers need, so N_F is reset then. Perception runs after every
+reveal move (as below, at most :data:`STUCK_MOVES` of them) moves something: revealing the hidden objects shrinks
+their volumes, which may open the floor a candidate's blockers need, so N_F is reset then. Perception runs after every
 action (inside the primitives). When the queue is empty but occluded space is left (objects put back hide their
 own former place from the views made while they were held, or objects jointly hide another), up to
 :data:`VIS_MOVES` moves of reconstructed objects reveal it (the paper's vis_rearrange: the objects in front of a
@@ -16,7 +16,7 @@ partly revealed one, else the move that reveals the most, by the greedy baseline
 refilled from what they reveal. The algorithm does not know how many objects there
 are: it succeeds when no known object is unreconstructed and no occluded space that could hide an object is
 left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs an object or
-counts a failure, and a failure streak ends the run (a reveal move resets it at most :data:`VIS_MOVES` times).
+counts a failure, and a failure streak ends the run (a reveal move resets it at most :data:`STUCK_MOVES` times).
 """
 
 from __future__ import annotations
@@ -39,6 +39,8 @@ HIDDEN_TOL_M3 = 20e-6
 ATTEMPTS = 2
 #: At most this many moves to reveal occlusion that is left when the queue is empty (the paper's vis_rearrange).
 VIS_MOVES = 3
+#: At most this many such moves when every queued candidate has failed its tries and occlusion is left (module docs).
+STUCK_MOVES = 3
 
 
 class Tally:
@@ -158,13 +160,13 @@ def run(
     t0 = time.perf_counter()
     ctx, tally = start(env, seed, ctx)
     queue: list[int] = []
-    failures = vis_moves = 0
+    failures = vis_moves = stuck_moves = 0
     reason = ""
     # Each pass reconstructs an object or counts a failure; a streak of ATTEMPTS * len(queue) failures ends the
-    # run unless a reveal move (at most VIS_MOVES in all) starts a new streak, and at most n_max objects are ever
-    # reconstructed: the loop is bounded by (n_max + VIS_MOVES) * (A * n_max + 1) passes.
+    # run unless a reveal move (at most STUCK_MOVES in all) starts a new streak, and at most n_max objects are ever
+    # reconstructed: the loop is bounded by (n_max + STUCK_MOVES) * (A * n_max + 1) + VIS_MOVES passes.
     n_max = ctx.belief.config.n_max
-    for _ in range((n_max + VIS_MOVES) * (ATTEMPTS * n_max + 1)):
+    for _ in range((n_max + STUCK_MOVES) * (ATTEMPTS * n_max + 1) + VIS_MOVES):
         codes = np.asarray(order.status_codes(ctx.belief.status))
         queue = [j for j in queue if codes[j] == order.REVEALED]
         queue += [int(j) for j in np.flatnonzero(codes == order.REVEALED) if int(j) not in queue]
@@ -199,10 +201,10 @@ def run(
         else:
             failures += 1
             queue = queue[1:] + [i]
-            if failures >= ATTEMPTS * len(queue) and vis_moves < VIS_MOVES and not _nothing_hidden(ctx):
+            if failures >= ATTEMPTS * len(queue) and stuck_moves < STUCK_MOVES and not _nothing_hidden(ctx):
                 # Every candidate failed, but occlusion is left: revealing it shrinks the hidden objects' volumes,
                 # which may open the floor the candidates' blockers need (the vis_rearrange of an empty queue).
-                vis_moves += 1
+                stuck_moves += 1
                 if _reveal(ctx, tally, say):
                     failures = 0
                     continue
