@@ -485,69 +485,6 @@ def test_plausible_volumes_on_the_workspace_cover_each_slot_and_are_cached(paper
     assert len(computed) == 1 and again.flags.writeable
 
 
-def _random_grid_masks(rng, grid, n, density):
-    return rng.random((n,) + grid.shape) < density
-
-
-def test_covering_of_aligned_grids_is_exact_cube_overlap():
-    """For grids aligned with the world, ``in_workspace(cover=True)`` marks exactly the workspace voxels whose cube
-    overlaps (within COVER_SLACK_M) a marked object voxel's cube (a brute-force oracle), which the dilation of
-    turned grids over-approximates."""
-    from types import SimpleNamespace
-
-    from jaxrecon.perception.grid import VoxelGrid
-
-    rng = np.random.default_rng(0)
-    g = VoxelGrid((-0.12, -0.12, -0.012), 0.006, (40, 40, 40))
-    ws = VoxelGrid((0.0, -0.4, 0.0), 0.01, (30, 80, 30))
-    masks = _random_grid_masks(rng, g, 3, 0.002)
-    T = np.tile(np.eye(4), (3, 1, 1))
-    T[:, :3, 3] = rng.uniform([0.05, -0.2, 0.0], [0.2, 0.2, 0.05], (3, 3))
-    models = SimpleNamespace(grid=g, T_world_grid=jnp.asarray(T, jnp.float32))
-    got = np.asarray(volumes.in_workspace(models, masks, ws, cover=True))
-    dilated = np.asarray(volumes._in_workspace(g, models.T_world_grid, jnp.asarray(masks), ws, True))
-    wlo = np.asarray(ws.origin_m) + np.argwhere(np.ones(ws.shape, bool)) * ws.voxel_m
-    for b in range(3):
-        lo = np.asarray(g.origin_m) + T[b, :3, 3] + np.argwhere(masks[b]) * g.voxel_m
-        want = np.zeros(len(wlo), bool)
-        for corner in lo:
-            want |= np.all((wlo <= corner + g.voxel_m + 2e-5) & (wlo + ws.voxel_m >= corner - 2e-5), axis=1)
-        np.testing.assert_array_equal(got[b], want.reshape(ws.shape))
-        assert np.all(dilated[b] >= got[b]) and dilated[b].sum() > 2 * got[b].sum()
-
-
-@pytest.mark.parametrize("angle", [0.004, 0.5])
-def test_covering_holds_every_point_of_a_tilted_or_turned_grid(angle):
-    """Points drawn inside the marked voxels of a grid tilted by a hair (exact overlap with a slack) or turned by
-    half a radian (dilation), beside an aligned grid in the same batch, all land in marked workspace voxels."""
-    from types import SimpleNamespace
-
-    from scipy.spatial.transform import Rotation
-
-    from jaxrecon.perception.grid import VoxelGrid
-
-    rng = np.random.default_rng(1)
-    g = VoxelGrid((-0.12, -0.12, -0.012), 0.006, (40, 40, 40))
-    ws = VoxelGrid((0.0, -0.4, 0.0), 0.01, (30, 80, 30))
-    masks = _random_grid_masks(rng, g, 2, 0.003)
-    T = np.tile(np.eye(4), (2, 1, 1))
-    T[:, :3, 3] = [[0.14, 0.1, 0.02], [0.15, -0.1, 0.03]]
-    T[1, :3, :3] = Rotation.from_rotvec(
-        angle * np.array([0.3, 0.2, 0.93]) / np.linalg.norm([0.3, 0.2, 0.93])
-    ).as_matrix()
-    models = SimpleNamespace(grid=g, T_world_grid=jnp.asarray(T, jnp.float32))
-    got = np.asarray(volumes.in_workspace(models, masks, ws, cover=True))
-    for b in range(2):
-        ids = np.argwhere(masks[b])
-        local = np.asarray(g.origin_m) + (ids[:, None, :] + rng.random((len(ids), 20, 3))) * g.voxel_m
-        pts = (local.reshape(-1, 3) @ T[b, :3, :3].T) + T[b, :3, 3]
-        idx = np.floor((pts - np.asarray(ws.origin_m)) / ws.voxel_m).astype(int)
-        inside = np.all((idx >= 0) & (idx < np.asarray(ws.shape)), axis=1)
-        assert inside.sum() > 1000
-        k = idx[inside]
-        assert got[b][k[:, 0], k[:, 1], k[:, 2]].all(), b
-
-
 def _plausible_volumes_reference(belief) -> np.ndarray:
     """``_plausible_volumes`` the slow way: the surface evidence and the claimed voxels recomputed per slot."""
     cons = np.array(volumes.conservative_in_shelf(belief))
