@@ -29,6 +29,7 @@ from jaxrecon.perception.grid import VoxelGrid
 from jaxrecon.perception.tsdf import ObjectModels
 from jaxrecon.perception.volumes import COVER_SLACK_M
 from jaxrecon.planning import collision_np
+from jaxrecon.planning.sweep import CHILDREN
 
 
 def slot_boxes(models: ObjectModels, mask: np.ndarray, slot: int, workspace: VoxelGrid):
@@ -70,19 +71,16 @@ def hidden_boxes(hidden: np.ndarray, hidden_fine: np.ndarray, workspace: VoxelGr
     of those fine voxels (the whole cube when all 8 are); a cube none of whose fine voxels is hidden has none (it was
     seen free in parts that cover it). (distinct flat cube indices (M,) int64, lows (M, 3), highs (M, 3)), metres,
     as :func:`slot_boxes`."""
-    X, Y, Z = workspace.shape
-    f = np.asarray(hidden_fine, bool).reshape(X, 2, Y, 2, Z, 2) & np.asarray(hidden, bool)[:, None, :, None, :, None]
-    # Per axis, whether a hidden fine voxel lies in the cube's lower half (index 0) or upper half (index 1).
-    halves = [
-        [f[:, k].any(axis=(2, 4)) for k in (0, 1)],
-        [f[:, :, :, k].any(axis=(1, 4)) for k in (0, 1)],
-        [f[:, :, :, :, :, k].any(axis=(1, 3)) for k in (0, 1)],
-    ]
-    cubes = np.argwhere(halves[0][0] | halves[0][1])
+    cubes = np.argwhere(np.asarray(hidden, bool))  # (K, 3): only the hidden cubes' 8 fine voxels are read
+    kids = 2 * cubes[:, None, :] + CHILDREN[None]  # (K, 8, 3)
+    f = np.asarray(hidden_fine, bool)[kids[..., 0], kids[..., 1], kids[..., 2]]  # (K, 8)
+    has = f.any(axis=1)
+    cubes, f = cubes[has], f[has]
+    # Per axis, whether a hidden fine voxel lies in the cube's lower half (offset 0) or upper half (offset 1).
+    low = np.stack([np.where(f[:, CHILDREN[:, a] == 0].any(axis=1), 0.0, 0.5) for a in range(3)], axis=1)
+    high = np.stack([np.where(f[:, CHILDREN[:, a] == 1].any(axis=1), 1.0, 0.5) for a in range(3)], axis=1)
     v = workspace.voxel_m
     cube_lo = np.asarray(workspace.origin_m) + cubes * v
-    low = np.stack([np.where(h[0][tuple(cubes.T)], 0.0, 0.5) for h in halves], axis=1)
-    high = np.stack([np.where(h[1][tuple(cubes.T)], 1.0, 0.5) for h in halves], axis=1)
     flat = np.ravel_multi_index(cubes.T, workspace.shape).astype(np.int64)
     return flat, cube_lo + low * v, cube_lo + high * v
 

@@ -24,7 +24,7 @@ from jaxrecon.perception import volumes
 from jaxrecon.perception.belief import Belief
 
 #: The 8 children of a workspace voxel on the fine grid, as index offsets (a, b, c) in {0, 1}^3.
-_CHILDREN = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, 8).T
+CHILDREN = np.array(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij")).reshape(3, 8).T
 #: Corner signs of a cube (8, 3) and the 3 x 3 x 3 lattice spanned by them (27, 3).
 _CORNERS = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1], indexing="ij")).reshape(3, 8).T
 _LATTICE = np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, 27).T
@@ -154,7 +154,7 @@ def hits_by_rows(belief: Belief, slot: int, lift_m: float, vols, net, front, flo
     if not met.any():
         return hit, 0, ""
     fg = belief.config.fine_workspace
-    idx = np.argwhere(net)[met][:, None, :] * 2 + _CHILDREN[None]  # (K, 8, 3) the met voxels' fine voxels
+    idx = np.argwhere(net)[met][:, None, :] * 2 + CHILDREN[None]  # (K, 8, 3) the met voxels' fine voxels
     fine = fine_hidden(belief, net, floor_band_m)[idx[..., 0], idx[..., 1], idx[..., 2]]
     centres = np.asarray(fg.origin_m) + (idx + 0.5) * fg.voxel_m
     fine_met = meets(centres.reshape(-1, 3), fg.voxel_m / 2).reshape(-1, 8)
