@@ -30,7 +30,7 @@ from jaxrecon.algorithms import TIMING_KEYS, AlgorithmResult
 from jaxrecon.env import Environment
 from jaxrecon.perception import order, volumes
 from jaxrecon.planning.primitives import Planner, PrimitiveResult, rearrange, reconstruct
-from jaxrecon.planning.rearrange import reveal
+from jaxrecon.planning.reveal import reveal
 
 #: Remaining occlusion (outside the wall shell, m^3) at or under which nothing can hide: less than the interior
 #: (2 x 2 x 7 voxels of 1 cm) of the smallest benchmark object, 4 x 4 x 9 cm.
@@ -115,7 +115,7 @@ def _nothing_hidden(ctx: Planner) -> bool:
 
 def _reveal(ctx: Planner, tally: Tally, say) -> bool:
     """With the queue empty and occlusion left (the paper's vis_rearrange): move the reconstructed objects in front
-    of a partly revealed object out of its way (``rearrange.reveal``, the first such object for which that
+    of a partly revealed object out of its way (``reveal.reveal``, the first such object for which that
     works); else one move of a reconstructed object that reveals the most occluded volume (by the greedy
     baseline's estimate, at least ``HIDDEN_TOL_M3``). Whether anything moved."""
     from jaxrecon.algorithms.baselines import greedy_move  # the baselines build on this module

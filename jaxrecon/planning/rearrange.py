@@ -77,6 +77,10 @@ class RearrangeConfig(GraspConfig):
     #: Leave a reconstructed object that meets only the vision cone where it is when it has no placement (module
     #: docs); False: ``rearrange`` fails then.
     keep_cone_blockers: bool = True
+    #: In ``reveal`` (:mod:`jaxrecon.planning.reveal`), when an object in front has no placement out of the lines
+    #: of sight to the partly revealed object's whole volume, place it out of those to the object's seen part
+    #: (grown by a voxel) instead; False: never.
+    reveal_seen_cone: bool = True
 
 
 #: Radius (metres) of the tool's corridor kept clear for a pick: the suction cup's radius (12.5 mm) plus the
@@ -498,56 +502,3 @@ def _movable_first(ctx: Planner, j: int, i: int, moved: dict, cfg: RearrangeConf
             return -1, f"blocker {j} cannot be moved now: the extraction sweep of object {k} meets objects {met}"
         chain.append(met[0])
     return -1, f"blocker {j} cannot be moved now: a chain of {len(chain)} objects in each other's way"
-
-
-def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> PrimitiveResult:
-    """Move the reconstructed objects seen in front of the partly revealed object ``k`` (``belief.in_front``, the
-    latest frame) out of its way: each to a placement outside the lines of sight to ``k``'s conservative volume
-    (its vision cone, :func:`vision_cone`) and that volume, front-most first (a blocker's own blockers first, as
-    in :func:`rearrange`). With ``k`` jointly hidden by several objects that were each put back where they stood,
-    no ``reconstruct`` can reveal it; moving them can (the paper's vis_rearrange). When an object has no free
-    placement, another reconstructed object may first be moved out of its way (:func:`make_room`, at most
-    ``cfg.room_moves`` such moves), as in :func:`rearrange`.
-
-    "refused" when ``k`` is not a partly revealed known object or no reconstructed object is in front of it
-    (nothing moved); "ok" when every such object was moved; "failed" with the reason otherwise. ``details``:
-    ``fronts``, ``moved`` (slot -> (x, y, yaw), the room moves too) and ``room`` (the objects moved to make room,
-    in order)."""
-    t0 = time.perf_counter()
-    _reset(ctx)
-    k = int(k)
-    b = ctx.belief
-    if holding(ctx):
-        return _done(ctx, "refused", holding(ctx), t0)
-    codes = np.asarray(order.status_codes(b.status))
-    if not 0 <= k < b.config.n_max or int(np.asarray(b.models.label)[k]) < 0 or codes[k] != order.PARTIAL:
-        return _done(ctx, "refused", f"object {k} is not a partly revealed known object", t0)
-    in_front = np.asarray(b.in_front)[:, k]
-    fronts = [int(j) for j in np.flatnonzero(in_front > 0) if codes[j] == order.RECONSTRUCTED]
-    if not fronts:
-        return _done(ctx, "refused", f"no reconstructed object is in front of object {k}", t0)
-    moved: dict = {}
-    room: list = []
-    info = dict(fronts=fronts, moved=moved, room=room)  # the details of every outcome below
-    for _ in range(2 * len(fronts) + 1 + cfg.room_moves):  # each round moves one object, never one twice
-        todo = [j for j in fronts if j not in moved]
-        if not todo:
-            return _done(ctx, "ok", "", t0, **info)
-        with ctx.timed("pose_generation"):
-            cons_ws = workspace_cons(ctx.belief)
-            ws = ctx.belief.config.workspace
-            cone = vision_cone(ws.centres_np(), ws.voxel_m, cons_ws[k], ctx.env.camera)
-        front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in todo}
-        j, why = _movable_first(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
-        if why:
-            return _done(ctx, "failed", why, t0, **info)
-        goal, why = _placement_or_room(ctx, j, cone | cons_ws[k], moved, room, cfg)
-        if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
-            continue
-        if goal is None:
-            return _done(ctx, "failed", why, t0, **info)
-        why = move_object(ctx, j, goal, cfg)
-        if why:
-            return _done(ctx, "failed", f"moving object {j}: {why}", t0, still_held=ctx.held_slot is not None, **info)
-        moved[j] = _xy_yaw(goal.T_world_grid)
-    return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, **info)

@@ -1,0 +1,125 @@
+"""``reveal(k)`` (the paper's vis_rearrange): move the reconstructed objects in front of the partly revealed object
+``k`` out of its way, so that the camera sees more of it.
+
+Each object in front (front-most first, a blocker's own blockers first, as in :func:`rearrange.rearrange`) goes
+to a placement outside ``k``'s conservative volume and outside the lines of sight to it (its vision cone,
+:func:`rearrange.vision_cone`). A partly revealed object's volume holds all the space it may fill, often a long
+shadow, and the lines of sight to all of it can cover much of the floor in front. When an object has no such
+placement, it is placed out of the lines of sight to ``k``'s seen part, grown by a voxel
+(``RearrangeConfig.reveal_seen_cone``): it then no longer stands where it hides what was seen of ``k``, so moving
+it shows the camera the part of ``k`` it hid, and ``k``'s status is decided again from the new frame. When that
+fails too, another reconstructed object may first be moved out of its way (:func:`rearrange.make_room`, at most
+``cfg.room_moves`` such moves). All loops are bounded. Only the placements' regions differ: every motion is
+planned and checked as in :func:`rearrange.rearrange`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from jaxrecon.perception import order, volumes
+from jaxrecon.planning.primitives import Planner, PrimitiveResult, workspace_cons
+from jaxrecon.planning.rearrange import (
+    RearrangeConfig,
+    _grow_yz,
+    _movable_first,
+    _slot_in_workspace,
+    _xy_yaw,
+    make_room,
+    move_object,
+    plan_placement,
+    vision_cone,
+)
+from jaxrecon.planning.sensing import _done, _reset, holding
+
+
+def reveal_regions(ctx: Planner, k: int, cfg: RearrangeConfig) -> list[np.ndarray]:
+    """The regions ((X, Y, Z) bool workspace masks) an object moved for ``k`` must keep out of, strictest first:
+    ``k``'s volume (:func:`primitives.workspace_cons`) and the lines of sight to all of it; then (with
+    ``cfg.reveal_seen_cone``) ``k``'s volume and the lines of sight to its seen part (its optimistic voxels,
+    grown by one voxel along every axis)."""
+    b = ctx.belief
+    ws = b.config.workspace
+    cons = workspace_cons(b)[k]
+    regions = [vision_cone(ws.centres_np(), ws.voxel_m, cons, ctx.env.camera) | cons]
+    if cfg.reveal_seen_cone:
+        seen = _slot_in_workspace(b, volumes.optimistic(b.models), k)
+        grown = _grow_yz(seen)
+        grown[1:] |= grown[:-1].copy()
+        grown[:-1] |= grown[1:].copy()
+        regions.append(vision_cone(ws.centres_np(), ws.voxel_m, grown, ctx.env.camera) | cons)
+    return regions
+
+
+def _placement(ctx: Planner, j: int, regions: list, moved: dict, room: list, narrowed: list, cfg: RearrangeConfig):
+    """(goal, "") a placement of ``j`` outside the first of ``regions`` that has one (``narrowed`` gets ``j`` when
+    it is not the first); else, while ``room`` is shorter than ``cfg.room_moves``, (None, "") after
+    :func:`rearrange.make_room` moved another object out of ``j``'s way (outside the last region; plan ``j`` again
+    on the new belief); else (None, why not)."""
+    whys = []
+    for n, region in enumerate(regions):
+        goal, why = plan_placement(ctx, j, region, cfg)
+        if goal is not None:
+            if n:
+                narrowed.append(j)
+            return goal, ""
+        whys.append(why if not n else f"out of the view of the seen part only: {why}")
+    why = "; ".join(whys)
+    if len(room) < cfg.room_moves:
+        k, room_why = make_room(ctx, j, regions[-1], moved, cfg)
+        if k >= 0:
+            room.append(k)
+            return None, ""
+        why = f"{why}; {room_why}"
+    return None, why
+
+
+def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> PrimitiveResult:
+    """Move the reconstructed objects seen in front of the partly revealed object ``k`` (``belief.in_front``, the
+    latest frame) out of its way (see the module docs). With ``k`` jointly hidden by several objects that were
+    each put back where they stood, no ``reconstruct`` can reveal it; moving them can.
+
+    "refused" when ``k`` is not a partly revealed known object or no reconstructed object is in front of it
+    (nothing moved); "ok" when every such object was moved; "failed" with the reason otherwise. ``details``:
+    ``fronts``, ``moved`` (slot -> (x, y, yaw), the room moves too), ``room`` (the objects moved to make room, in
+    order) and ``narrowed`` (the objects placed out of the view of ``k``'s seen part only)."""
+    t0 = time.perf_counter()
+    _reset(ctx)
+    k = int(k)
+    b = ctx.belief
+    if holding(ctx):
+        return _done(ctx, "refused", holding(ctx), t0)
+    codes = np.asarray(order.status_codes(b.status))
+    if not 0 <= k < b.config.n_max or int(np.asarray(b.models.label)[k]) < 0 or codes[k] != order.PARTIAL:
+        return _done(ctx, "refused", f"object {k} is not a partly revealed known object", t0)
+    in_front = np.asarray(b.in_front)[:, k]
+    fronts = [int(j) for j in np.flatnonzero(in_front > 0) if codes[j] == order.RECONSTRUCTED]
+    if not fronts:
+        return _done(ctx, "refused", f"no reconstructed object is in front of object {k}", t0)
+    moved: dict = {}
+    room: list = []
+    narrowed: list = []
+    info = dict(fronts=fronts, moved=moved, room=room, narrowed=narrowed)  # the details of every outcome below
+    for _ in range(2 * len(fronts) + 1 + cfg.room_moves):  # each round moves one object, never one twice
+        todo = [j for j in fronts if j not in moved]
+        if not todo:
+            return _done(ctx, "ok", "", t0, **info)
+        with ctx.timed("pose_generation"):
+            cons_ws = workspace_cons(ctx.belief)
+            regions = reveal_regions(ctx, k, cfg)
+        front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in todo}
+        j, why = _movable_first(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
+        if why:
+            return _done(ctx, "failed", why, t0, **info)
+        goal, why = _placement(ctx, j, regions, moved, room, narrowed, cfg)
+        if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
+            continue
+        if goal is None:
+            return _done(ctx, "failed", why, t0, **info)
+        why = move_object(ctx, j, goal, cfg)
+        if why:
+            return _done(ctx, "failed", f"moving object {j}: {why}", t0, still_held=ctx.held_slot is not None, **info)
+        moved[j] = _xy_yaw(goal.T_world_grid)
+    return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, **info)

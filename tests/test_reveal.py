@@ -1,0 +1,128 @@
+"""``reveal`` (:mod:`jaxrecon.planning.reveal`, the paper's vis_rearrange): the reconstructed objects in front of a
+partly revealed one are moved out of its view, in the real world with zero ground-truth collisions."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from jaxrecon.perception import order
+from jaxrecon.planning import rearrange
+from jaxrecon.planning import reveal as R
+from jaxrecon.planning.primitives import Planner, workspace_cons
+from jaxrecon.planning.rearrange import RearrangeConfig
+from sims.instances import Instance, ObjectSpec
+from sims.world import World
+
+LEFT = ObjectSpec("box", (0.06, -0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+RIGHT = ObjectSpec("box", (0.06, 0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
+BEHIND = ObjectSpec("box", (0.2, 0.0, 0.046), 0.0, size=(0.06, 0.06, 0.09))
+
+
+def codes(ctx) -> np.ndarray:
+    return np.asarray(order.status_codes(ctx.belief.status))
+
+
+def mark_all_but_the_hidden_one_reconstructed(ctx, n: int) -> tuple[list[int], int]:
+    """(the ``n`` known slots, the one partly seen slot k): every known slot but k marked reconstructed without
+    sensing (their first-view volumes)."""
+    c = codes(ctx)
+    known = [int(s) for s in np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)]
+    assert len(known) == n
+    partial = [s for s in known if c[s] == order.PARTIAL]
+    assert len(partial) == 1, c
+    status = ctx.belief.status
+    for s in known:
+        if s != partial[0]:
+            status = order.mark_reconstructed(status, s)
+    ctx.belief = dataclasses.replace(ctx.belief, status=status)
+    return known, partial[0]
+
+
+def test_reveal_moves_the_reconstructed_objects_in_front_of_a_partly_seen_one(paper):
+    """Two boxes (marked reconstructed without sensing: their first-view volumes) hide most of a third one behind
+    the gap between them. ``reveal`` moves the ones in front of it out of its view, with zero ground-truth
+    collisions, and the third box is revealed."""
+    instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 3)
+        assert R.reveal(ctx, known[0] if known[0] != k else known[1]).status == "refused"  # not partly revealed
+        r = R.reveal(ctx, k)
+        assert world.audit.collisions == []
+        assert r.status == "ok", r.reason
+        assert r.details["moved"], r.details
+        assert codes(ctx)[k] == order.REVEALED
+
+
+def test_reveal_makes_room_when_an_object_in_front_has_no_placement(paper, monkeypatch):
+    """The jointly hidden box again, with a fourth reconstructed box off to the side, and the first placement
+    planned for an object in front of it failing (as in a crowded shelf): ``reveal`` moves another reconstructed
+    object out of that object's way (``make_room``; not one in front, which stands in the view), then moves the
+    objects in front, with zero ground-truth collisions, and the hidden box is revealed."""
+    side = ObjectSpec("box", (0.08, 0.27, 0.046), 0.0, size=(0.05, 0.05, 0.09))
+    instance = Instance(name="jointly-hidden-room", n_objects=4, level=2, objects=(LEFT, RIGHT, BEHIND, side))
+    real_plan = R.plan_placement
+    calls = []
+
+    def first_fails(ctx, j, avoid, cfg, *args, **kwargs):
+        calls.append(j)
+        if all(c == calls[0] for c in calls):  # the first object's plans fail, in every region, until room is made
+            return None, f"no free placement of object {j} (the test's)"
+        return real_plan(ctx, j, avoid, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(R, "plan_placement", first_fails)
+    monkeypatch.setattr(rearrange, "plan_placement", first_fails)  # make_room's
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 4)
+        r = R.reveal(ctx, k)
+        assert world.audit.collisions == []
+        assert r.status == "ok", r.reason
+        fronts = r.details["fronts"]
+        assert len(r.details["room"]) == 1 and r.details["room"][0] not in fronts + [k], r.details
+        assert set(r.details["moved"]) == set(fronts) | set(r.details["room"])
+        assert r.details["narrowed"] == []
+        assert codes(ctx)[k] == order.REVEALED
+
+
+def test_with_no_placement_out_of_the_whole_cone_an_object_in_front_goes_out_of_the_seen_parts_view(paper, monkeypatch):
+    """The jointly hidden box, with every placement that keeps out of the lines of sight to its whole volume
+    refused (as when its shadow's cone covers the floor in front): ``reveal`` places the objects in front out of
+    the view of its seen part only (``details["narrowed"]``), outside its volume, with zero ground-truth
+    collisions, and the box is seen more; with ``reveal_seen_cone`` off it fails with the placement's reason."""
+    real_plan, real_regions = R.plan_placement, R.reveal_regions
+    firsts = []
+
+    def regions(ctx, k, cfg):
+        out = real_regions(ctx, k, cfg)
+        firsts.append(out[0])
+        if len(out) > 1:  # here the view of the seen part is smaller than that of the whole volume
+            assert out[1].sum() < out[0].sum()
+        return out
+
+    def whole_cone_fails(ctx, j, avoid, cfg, *args, **kwargs):
+        if avoid is firsts[-1]:
+            return None, f"no free placement of object {j} (the test's)"
+        return real_plan(ctx, j, avoid, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(R, "reveal_regions", regions)
+    monkeypatch.setattr(R, "plan_placement", whole_cone_fails)
+    instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
+    off = dataclasses.replace(RearrangeConfig(), reveal_seen_cone=False, room_moves=0)
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 3)
+        r = R.reveal(ctx, k, off)
+        assert r.status == "failed" and "the test's" in r.reason and world.audit.motions == 0, r.reason
+        pixels = int(np.asarray(ctx.belief.status.pixels)[k])
+        cfg = dataclasses.replace(RearrangeConfig(), room_moves=0)
+        r = R.reveal(ctx, k, cfg)
+        assert world.audit.collisions == []
+        assert r.status == "ok", r.reason
+        assert r.details["narrowed"] and set(r.details["narrowed"]) <= set(r.details["moved"]), r.details
+        cons = workspace_cons(ctx.belief)
+        for j in r.details["moved"]:
+            assert not (cons[j] & cons[k]).any()
+        assert codes(ctx)[k] == order.REVEALED or int(np.asarray(ctx.belief.status.pixels)[k]) > pixels
