@@ -13,7 +13,7 @@ from jaxrecon.planning import reveal as R
 from jaxrecon.planning.primitives import Planner, workspace_cons
 from jaxrecon.planning.rearrange import RearrangeConfig
 from sims.instances import Instance, ObjectSpec
-from sims.world import World
+from sims.world import GroundTruth, World
 
 LEFT = ObjectSpec("box", (0.06, -0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
 RIGHT = ObjectSpec("box", (0.06, 0.045, 0.061), 0.0, size=(0.05, 0.05, 0.12))
@@ -126,3 +126,32 @@ def test_with_no_placement_out_of_the_whole_cone_an_object_in_front_goes_out_of_
         for j in r.details["moved"]:
             assert not (cons[j] & cons[k]).any()
         assert codes(ctx)[k] == order.REVEALED or int(np.asarray(ctx.belief.status.pixels)[k]) > pixels
+
+
+def test_with_no_floor_for_the_object_in_front_reveal_peeks_behind_it_and_puts_it_back(paper, monkeypatch):
+    """A reconstructed box alone in front of a taller, partly seen one, and no placement for it anywhere (every
+    plan refused, no room): ``reveal`` takes it out, holds it aside and puts it back where it stood (within 2 mm
+    and 1 degree in the ground truth), with zero ground-truth collisions, and the box behind is revealed; with
+    ``reveal_peek`` off, it fails with nothing moved."""
+    front = ObjectSpec("box", (0.06, 0.0, 0.046), 0.0, size=(0.05, 0.05, 0.09))
+    behind = ObjectSpec("box", (0.26, 0.03, 0.076), 0.0, size=(0.06, 0.06, 0.15))
+    monkeypatch.setattr(R, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)"))
+    instance = Instance(name="peek", n_objects=2, level=1, objects=(front, behind))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 2)
+        j = next(s for s in known if s != k)
+        off = dataclasses.replace(RearrangeConfig(), room_moves=0, reveal_peek=False)
+        r = R.reveal(ctx, k, off)
+        assert r.status == "failed" and "the test's" in r.reason and world.audit.motions == 0, r.reason
+        truth = GroundTruth(world)
+        before = truth.object_poses()
+        r = R.reveal(ctx, k, dataclasses.replace(off, reveal_peek=True))
+        assert world.audit.collisions == []
+        assert r.details["peeked"] == j and r.status == "ok", r.reason
+        assert codes(ctx)[k] == order.REVEALED and ctx.held_slot is None
+        after = truth.object_poses()
+        for o in (0, 1):  # the world's objects: the box in front (moved and put back) and the one behind
+            assert np.linalg.norm(after[o][:3, 3] - before[o][:3, 3]) < 0.002, (o, after[o], before[o])
+            turn = np.trace(after[o][:3, :3].T @ before[o][:3, :3])
+            assert np.arccos(np.clip((turn - 1) / 2, -1, 1)) < np.radians(1.0), o

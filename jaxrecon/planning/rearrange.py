@@ -81,6 +81,9 @@ class RearrangeConfig(GraspConfig):
     #: of sight to the partly revealed object's whole volume, place it out of those to the object's seen part
     #: (grown by a voxel) instead; False: never.
     reveal_seen_cone: bool = True
+    #: In ``reveal``, when an object in front has no placement at all (nor room made for one), take it out, hold it
+    #: aside, look and put it back where it stood (``reveal.peek``); False: never.
+    reveal_peek: bool = True
 
 
 #: Radius (metres) of the tool's corridor kept clear for a pick: the suction cup's radius (12.5 mm) plus the

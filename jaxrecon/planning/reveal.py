@@ -9,8 +9,10 @@ placement, it is placed out of the lines of sight to ``k``'s seen part, grown by
 (``RearrangeConfig.reveal_seen_cone``): it then no longer stands where it hides what was seen of ``k``, so moving
 it shows the camera the part of ``k`` it hid, and ``k``'s status is decided again from the new frame. When that
 fails too, another reconstructed object may first be moved out of its way (:func:`rearrange.make_room`, at most
-``cfg.room_moves`` such moves). All loops are bounded. Only the placements' regions differ: every motion is
-planned and checked as in :func:`rearrange.rearrange`.
+``cfg.room_moves`` such moves). When no room can be made either, the object in front is taken out, held aside and
+put back where it stood (:func:`peek`, ``RearrangeConfig.reveal_peek``): that needs no floor, and the camera sees
+``k`` and the space the object hid while it is out. All loops are bounded. Only the placements' regions differ:
+every motion is planned and checked as in :func:`rearrange.rearrange`.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import time
 import numpy as np
 
 from jaxrecon.perception import order, volumes
-from jaxrecon.planning.primitives import Planner, PrimitiveResult, workspace_cons
+from jaxrecon.planning.grasping import pick, put_back, recovery_note
+from jaxrecon.planning.primitives import Planner, PrimitiveResult, grasp_point, workspace_cons
 from jaxrecon.planning.rearrange import (
     RearrangeConfig,
     _grow_yz,
@@ -32,7 +35,16 @@ from jaxrecon.planning.rearrange import (
     plan_placement,
     vision_cone,
 )
-from jaxrecon.planning.sensing import _done, _reset, holding
+from jaxrecon.planning.sensing import (
+    ReconstructConfig,
+    _done,
+    _reset,
+    _sensing_pose,
+    go_home,
+    holding,
+    sensing_centre,
+    settle,
+)
 
 
 def reveal_regions(ctx: Planner, k: int, cfg: RearrangeConfig) -> list[np.ndarray]:
@@ -84,7 +96,8 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
     "refused" when ``k`` is not a partly revealed known object or no reconstructed object is in front of it
     (nothing moved); "ok" when every such object was moved; "failed" with the reason otherwise. ``details``:
     ``fronts``, ``moved`` (slot -> (x, y, yaw), the room moves too), ``room`` (the objects moved to make room, in
-    order) and ``narrowed`` (the objects placed out of the view of ``k``'s seen part only)."""
+    order), ``narrowed`` (the objects placed out of the view of ``k``'s seen part only) and, after a
+    :func:`peek`, ``peeked`` (the object held aside): "ok" then when ``k`` was revealed, else "failed"."""
     t0 = time.perf_counter()
     _reset(ctx)
     k = int(k)
@@ -116,6 +129,14 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
         goal, why = _placement(ctx, j, regions, moved, room, narrowed, cfg)
         if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
             continue
+        if goal is None and cfg.reveal_peek and j in fronts:  # no floor for j: look behind it, put it back
+            info["peeked"] = j
+            peek_why = _peek(ctx, j, cfg)
+            if int(order.status_codes(ctx.belief.status)[k]) == order.REVEALED:
+                return _done(ctx, "ok", f"object {k} was revealed while object {j} was held aside", t0, **info)
+            return _done(ctx, "failed", f"{why}; object {k} still partly hidden after a peek behind object {j}"
+                         + (f" ({peek_why})" if peek_why else ""), t0, still_held=ctx.held_slot is not None,
+                         **info)  # fmt: skip
         if goal is None:
             return _done(ctx, "failed", why, t0, **info)
         why = move_object(ctx, j, goal, cfg)
@@ -123,3 +144,46 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
             return _done(ctx, "failed", f"moving object {j}: {why}", t0, still_held=ctx.held_slot is not None, **info)
         moved[j] = _xy_yaw(goal.T_world_grid)
     return _done(ctx, "failed", f"objects in front of object {k} remain after the move bound", t0, **info)
+
+
+def peek(ctx: Planner, j: int, cfg: RearrangeConfig = RearrangeConfig()) -> PrimitiveResult:
+    """Take the reconstructed object ``j`` out of the shelf, hold it aside, look, and put it back where it stood
+    (see :func:`_peek`). "refused" when ``j`` is not a reconstructed object (nothing moved); "ok" when it is back
+    and the robot home; "failed" with the reason otherwise (``details["still_held"]``)."""
+    t0 = time.perf_counter()
+    _reset(ctx)
+    j = int(j)
+    b = ctx.belief
+    if holding(ctx):
+        return _done(ctx, "refused", holding(ctx), t0)
+    if not 0 <= j < b.config.n_max or int(np.asarray(order.status_codes(b.status))[j]) != order.RECONSTRUCTED:
+        return _done(ctx, "refused", f"object {j} is not a reconstructed object", t0)
+    why = _peek(ctx, j, cfg)
+    return _done(ctx, "failed" if why else "ok", why, t0, still_held=ctx.held_slot is not None)
+
+
+def _peek(ctx: Planner, j: int, cfg: RearrangeConfig, sensing: ReconstructConfig = ReconstructConfig()) -> str:
+    """Pick the reconstructed ``j`` (:func:`grasping.pick`, which checks its extraction), hold it at the best
+    reachable sensing pose on the side away from its place (:func:`sensing.sensing_centre`; the shelf behind its
+    place is then in view), observe, put it back exactly (:func:`grasping.put_back`), home, observe. The space
+    ``j`` leaves is its own, so no placement is needed. "" or why not; a failure while holding puts ``j`` back."""
+    face = grasp_point(ctx.belief, j)
+    if face is None:
+        return f"object {j} has no observed surface"
+    centre = sensing_centre(sensing, float(face[1]))
+    p, why = pick(ctx, j, cfg)
+    if p is None:
+        return why + settle(ctx)
+    ctx.sense()
+    ctx.checker.update(ctx.belief, held_slot=j, T_tcp_grid=ctx.T_tcp_grid)
+    path, aside, _ = _sensing_pose(ctx, j, sensing, centre)
+    if path is not None:
+        aside = ctx.execute(path, f"hold {j} aside")
+        if not aside:
+            ctx.sense()
+    why = put_back(ctx, p, cfg)
+    if why:
+        return f"{aside or 'held aside'}; {recovery_note(why)}" + settle(ctx)
+    why = go_home(ctx)
+    ctx.sense()
+    return why or (f"not held aside: {aside}" if aside else "")
