@@ -110,14 +110,14 @@ def test_with_no_placement_out_of_the_whole_cone_an_object_in_front_goes_out_of_
     monkeypatch.setattr(R, "reveal_regions", regions)
     monkeypatch.setattr(R, "plan_placement", whole_cone_fails)
     instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
-    off = dataclasses.replace(RearrangeConfig(), reveal_seen_cone=False, room_moves=0)
+    off = dataclasses.replace(RearrangeConfig(), reveal_seen_cone=False, room_moves=0, reveal_peek=False)
     with World(instance, paper.shelf, paper.camera) as world:
         ctx = Planner.create(world, seed=0)
         known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 3)
         r = R.reveal(ctx, k, off)
         assert r.status == "failed" and "the test's" in r.reason and world.audit.motions == 0, r.reason
         pixels = int(np.asarray(ctx.belief.status.pixels)[k])
-        cfg = dataclasses.replace(RearrangeConfig(), room_moves=0)
+        cfg = dataclasses.replace(RearrangeConfig(), room_moves=0, reveal_peek=False)
         r = R.reveal(ctx, k, cfg)
         assert world.audit.collisions == []
         assert r.status == "ok", r.reason
@@ -148,10 +148,37 @@ def test_with_no_floor_for_the_object_in_front_reveal_peeks_behind_it_and_puts_i
         before = truth.object_poses()
         r = R.reveal(ctx, k, dataclasses.replace(off, reveal_peek=True))
         assert world.audit.collisions == []
-        assert r.details["peeked"] == j and r.status == "ok", r.reason
+        assert r.details["peeked"] == [j] and r.status == "ok", r.reason
         assert codes(ctx)[k] == order.REVEALED and ctx.held_slot is None
         after = truth.object_poses()
         for o in (0, 1):  # the world's objects: the box in front (moved and put back) and the one behind
             assert np.linalg.norm(after[o][:3, 3] - before[o][:3, 3]) < 0.002, (o, after[o], before[o])
             turn = np.trace(after[o][:3, :3].T @ before[o][:3, :3])
             assert np.arccos(np.clip((turn - 1) / 2, -1, 1)) < np.radians(1.0), o
+
+
+def test_with_several_objects_in_front_and_no_floor_reveal_peeks_behind_each_once(paper, monkeypatch):
+    """The jointly hidden box, with no placement for either box in front: ``reveal`` peeks behind each of them once,
+    in turn until it is revealed (neither alone need reveal it), puts both back where they stood (within 2 mm), with
+    zero ground-truth collisions, and the never-observed-free space shrinks."""
+    from jaxrecon.perception import volumes
+
+    monkeypatch.setattr(R, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)"))
+    instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 3)
+        truth = GroundTruth(world)
+        before, hidden = truth.object_poses(), volumes.remaining_occluded_m3(ctx.belief)
+        r = R.reveal(ctx, k, dataclasses.replace(RearrangeConfig(), room_moves=0))
+        assert world.audit.collisions == [] and ctx.held_slot is None
+        peeked, fronts = r.details["peeked"], r.details["fronts"]
+        assert len(fronts) == 2 and len(set(peeked)) == len(peeked) and set(peeked) <= set(fronts), r.details
+        if r.status == "ok":  # revealed after a peek: no further peek
+            assert codes(ctx)[k] == order.REVEALED and "held aside" in r.reason
+        else:
+            assert r.status == "failed" and sorted(peeked) == sorted(fronts), r.reason
+        assert r.motions > 0 and volumes.remaining_occluded_m3(ctx.belief) < hidden
+        after = truth.object_poses()
+        for o in (0, 1, 2):
+            assert np.linalg.norm(after[o][:3, 3] - before[o][:3, 3]) < 0.002, o

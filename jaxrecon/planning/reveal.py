@@ -97,7 +97,8 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
     (nothing moved); "ok" when every such object was moved; "failed" with the reason otherwise. ``details``:
     ``fronts``, ``moved`` (slot -> (x, y, yaw), the room moves too), ``room`` (the objects moved to make room, in
     order), ``narrowed`` (the objects placed out of the view of ``k``'s seen part only) and, after a
-    :func:`peek`, ``peeked`` (the object held aside): "ok" then when ``k`` was revealed, else "failed"."""
+    :func:`peek`, ``peeked`` (the objects held aside, each at most once, in order): "ok" as soon as ``k`` is revealed,
+    else "failed" once every object in front was moved or peeked behind."""
     t0 = time.perf_counter()
     _reset(ctx)
     k = int(k)
@@ -114,10 +115,17 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
     moved: dict = {}
     room: list = []
     narrowed: list = []
-    info = dict(fronts=fronts, moved=moved, room=room, narrowed=narrowed)  # the details of every outcome below
-    for _ in range(2 * len(fronts) + 1 + cfg.room_moves):  # each round moves one object, never one twice
-        todo = [j for j in fronts if j not in moved]
+    peeked: list = []
+    info = dict(fronts=fronts, moved=moved, room=room, narrowed=narrowed, peeked=peeked)  # every outcome's details
+    notes: list = []  # why the peeks did not reveal k
+    # Each round moves an object (never one twice), makes room (at most cfg.room_moves) or peeks behind an object in
+    # front (never one twice).
+    for _ in range(3 * len(fronts) + 1 + cfg.room_moves):
+        todo = [j for j in fronts if j not in moved and j not in peeked]
         if not todo:
+            if peeked:
+                return _done(ctx, "failed", f"object {k} still partly hidden after peeks behind objects {peeked}: "
+                             + "; ".join(notes), t0, **info)  # fmt: skip
             return _done(ctx, "ok", "", t0, **info)
         with ctx.timed("pose_generation"):
             cons_ws = workspace_cons(ctx.belief)
@@ -130,13 +138,14 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
         if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
             continue
         if goal is None and cfg.reveal_peek and j in fronts:  # no floor for j: look behind it, put it back
-            info["peeked"] = j
+            peeked.append(j)
             peek_why = _peek(ctx, j, cfg)
             if int(order.status_codes(ctx.belief.status)[k]) == order.REVEALED:
                 return _done(ctx, "ok", f"object {k} was revealed while object {j} was held aside", t0, **info)
-            return _done(ctx, "failed", f"{why}; object {k} still partly hidden after a peek behind object {j}"
-                         + (f" ({peek_why})" if peek_why else ""), t0, still_held=ctx.held_slot is not None,
-                         **info)  # fmt: skip
+            if ctx.held_slot is not None:
+                return _done(ctx, "failed", f"peeking behind object {j}: {peek_why}", t0, still_held=True, **info)
+            notes.append(f"object {j}: {why}" + (f" ({peek_why})" if peek_why else ""))
+            continue  # the other objects in front, on the belief the peek updated
         if goal is None:
             return _done(ctx, "failed", why, t0, **info)
         why = move_object(ctx, j, goal, cfg)
