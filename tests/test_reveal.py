@@ -109,6 +109,7 @@ def test_with_no_placement_out_of_the_whole_cone_an_object_in_front_goes_out_of_
 
     monkeypatch.setattr(R, "reveal_regions", regions)
     monkeypatch.setattr(R, "plan_placement", whole_cone_fails)
+    monkeypatch.setattr(rearrange, "plan_placement", whole_cone_fails)  # the last region's plan
     instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
     off = dataclasses.replace(RearrangeConfig(), reveal_seen_cone=False, room_moves=0, reveal_peek=False)
     with World(instance, paper.shelf, paper.camera) as world:
@@ -135,7 +136,10 @@ def test_with_no_floor_for_the_object_in_front_reveal_peeks_behind_it_and_puts_i
     ``reveal_peek`` off, it fails with nothing moved."""
     front = ObjectSpec("box", (0.06, 0.0, 0.046), 0.0, size=(0.05, 0.05, 0.09))
     behind = ObjectSpec("box", (0.26, 0.03, 0.076), 0.0, size=(0.06, 0.06, 0.15))
-    monkeypatch.setattr(R, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)"))
+    for module in (R, rearrange):  # the last region's plan and make_room's are rearrange's
+        monkeypatch.setattr(
+            module, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)")
+        )
     instance = Instance(name="peek", n_objects=2, level=1, objects=(front, behind))
     with World(instance, paper.shelf, paper.camera) as world:
         ctx = Planner.create(world, seed=0)
@@ -163,7 +167,10 @@ def test_with_several_objects_in_front_and_no_floor_reveal_peeks_behind_each_onc
     zero ground-truth collisions, and the never-observed-free space shrinks."""
     from jaxrecon.perception import volumes
 
-    monkeypatch.setattr(R, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)"))
+    for module in (R, rearrange):  # the last region's plan and make_room's are rearrange's
+        monkeypatch.setattr(
+            module, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)")
+        )
     instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
     with World(instance, paper.shelf, paper.camera) as world:
         ctx = Planner.create(world, seed=0)

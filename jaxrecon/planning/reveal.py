@@ -28,9 +28,9 @@ from jaxrecon.planning.rearrange import (
     RearrangeConfig,
     _grow_yz,
     _movable_first,
+    _placement_or_room,
     _slot_in_workspace,
     _xy_yaw,
-    make_room,
     move_object,
     plan_placement,
     vision_cone,
@@ -67,25 +67,21 @@ def reveal_regions(ctx: Planner, k: int, cfg: RearrangeConfig) -> list[np.ndarra
 
 def _placement(ctx: Planner, j: int, regions: list, moved: dict, room: list, narrowed: list, cfg: RearrangeConfig):
     """(goal, "") a placement of ``j`` outside the first of ``regions`` that has one (``narrowed`` gets ``j`` when
-    it is not the first); else, while ``room`` is shorter than ``cfg.room_moves``, (None, "") after
-    :func:`rearrange.make_room` moved another object out of ``j``'s way (outside the last region; plan ``j`` again
-    on the new belief); else (None, why not)."""
+    it is not the first); else, as :func:`rearrange._placement_or_room` on the last region: (None, "") after
+    :func:`rearrange.make_room` moved another object out of ``j``'s way (plan ``j`` again on the new belief), or
+    (None, why not)."""
     whys = []
-    for n, region in enumerate(regions):
+    for region in regions[:-1]:
         goal, why = plan_placement(ctx, j, region, cfg)
         if goal is not None:
-            if n:
-                narrowed.append(j)
             return goal, ""
-        whys.append(why if not n else f"out of the view of the seen part only: {why}")
-    why = "; ".join(whys)
-    if len(room) < cfg.room_moves:
-        k, room_why = make_room(ctx, j, regions[-1], moved, cfg)
-        if k >= 0:
-            room.append(k)
-            return None, ""
-        why = f"{why}; {room_why}"
-    return None, why
+        whys.append(why)
+    goal, why = _placement_or_room(ctx, j, regions[-1], moved, room, cfg)
+    if goal is not None and len(regions) > 1:
+        narrowed.append(j)
+    if goal is not None or not why:
+        return goal, ""
+    return None, "; ".join(whys + [f"out of the view of the seen part only: {why}" if whys else why])
 
 
 def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> PrimitiveResult:
