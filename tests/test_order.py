@@ -3,7 +3,10 @@ references, rendered paper and generated instances, and ground truth."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -133,6 +136,40 @@ def test_two_rectangles_by_hand():
     depth[1:5, 4:7] = 1.0005  # within the margin: no order, a tie for both
     in_front, flags, _ = O.frame_cues(depth, seg, 4)
     assert not np.asarray(in_front).any() and list(np.asarray(flags.tie)) == [True, True, False, False]
+
+
+def test_a_revealed_object_behind_only_reconstructed_ones_may_be_extracted():
+    seg = np.full((6, 10), SEG_SHELF, np.int32)
+    depth = np.full((6, 10), 2.0, np.float32)
+    seg[1:5, 1:4], depth[1:5, 1:4] = 0, 1.0  # object 0 in front of object 1 ...
+    seg[1:5, 4:7], depth[1:5, 4:7] = 1, 1.5
+    seg[1:5, 7:9], depth[1:5, 7:9] = 2, 1.2  # ... and so is object 2
+    in_front, flags, counts = O.frame_cues(depth, seg, 4)
+    assert np.asarray(in_front)[0, 1] > 0 and np.asarray(in_front)[2, 1] > 0
+    t, f = np.ones(4, bool), np.zeros(4, bool)
+
+    def status(revealed, reconstructed, pixels=np.asarray(counts)):
+        return O.ObjectStatus(jnp.asarray(t), jnp.asarray(revealed), jnp.asarray(reconstructed), jnp.asarray(pixels))
+
+    def past(st, fl=flags):
+        return np.asarray(O.extractable_past_known(st, in_front, fl)).tolist()
+
+    revealed = np.array([True, True, True, False])
+    sinks = [True, False, True, False]  # the ODG's sinks, 0 and 2, are extractable in every case
+    assert past(status(revealed, f)) == sinks  # objects 0 and 2 in front of 1 are not known whole
+    assert past(status(revealed, np.array([True, False, False, False]))) == sinks  # object 2 is not
+    both = np.array([True, False, True, False])
+    assert past(status(revealed, both)) == [True, True, True, False]  # both are: object 1 may be extracted
+    assert np.asarray(O.extractable(status(revealed, both), in_front, flags)).tolist() == sinks
+    assert past(status(both, both)) == sinks  # object 1 never revealed: no
+    hidden_now = np.asarray(counts).copy()
+    hidden_now[1] = 0
+    assert past(status(revealed, both, hidden_now)) == sinks  # not visible now: no
+    flagged = dataclasses.replace(flags, tie=flags.tie.at[1].set(True))
+    assert past(status(revealed, both), flagged) == sinks  # an uncertainty on it: no
+    assert np.asarray(jax.jit(O.extractable_past_known)(status(revealed, both), in_front, flags)).tolist() == past(
+        status(revealed, both)
+    )
 
 
 @pytest.mark.parametrize("seed", range(12))

@@ -349,6 +349,26 @@ def extractable(status: ObjectStatus, in_front, flags: UncertaintyFlags) -> jax.
     return _clear_now(jnp.asarray(in_front), flags, status.pixels)
 
 
+@jax.jit
+def _clear_of_unknown(status: ObjectStatus, in_front, flags: UncertaintyFlags) -> jax.Array:
+    unknown_in_front = ((in_front > 0) & ~status.reconstructed[:, None]).any(axis=0)
+    return status.revealed & ~status.reconstructed & (status.pixels > 0) & ~unknown_in_front & ~flags.any()
+
+
+def extractable_past_known(status: ObjectStatus, in_front, flags: UncertaintyFlags) -> jax.Array:
+    """(n_max,) bool: :func:`extractable`, or revealed (earlier; the flag is sticky), not reconstructed, visible now
+    with no uncertainty flag, and every object in front of it now reconstructed.
+
+    Such an object was once seen whole, so its extent is bounded; it has not moved since (only reconstructed objects
+    are moved), and what hides part of it now is known whole. It may be extracted like a sink of the ODG; its
+    extraction sweep is checked against the belief as for any other (the objects in front are obstacles there).
+    """
+    _check_cues(status, in_front, flags)
+    return _clear_now(jnp.asarray(in_front), flags, status.pixels) | _clear_of_unknown(
+        status, jnp.asarray(in_front), flags
+    )
+
+
 def topological_order(occludes, nodes: Iterable[int] | None = None) -> list[int]:
     """An extraction order of ``nodes`` (default: all slots): every occluder before what it occludes.
 

@@ -461,8 +461,8 @@ def refusal(belief: Belief, slot: int) -> str:
     names = {order.HIDDEN: "hidden", order.PARTIAL: "partially revealed", order.RECONSTRUCTED: "reconstructed"}
     if code != order.REVEALED:
         return f"object {slot} is {names.get(code, code)}, not fully revealed"
-    if not bool(np.asarray(order.extractable(belief.status, belief.in_front, belief.flags))[slot]):
-        return f"object {slot} is not extractable now (an object or an uncertainty is in front of it)"
+    if not bool(np.asarray(order.extractable_past_known(belief.status, belief.in_front, belief.flags))[slot]):
+        return f"object {slot} is not extractable now (an unreconstructed object or an uncertainty is in front of it)"
     return ""
 
 
