@@ -448,7 +448,9 @@ def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: Rearran
     which ``j`` would have reachable placements (:func:`reach.first_reachable` on the belief without them), most
     such placements first, at most ``cfg.room_tries``. Each is placed outside ``avoid`` and out of the lane of the
     front-most of ``j``'s placements that its going opens (:func:`_push_lane`), validated by IK, and moved like a
-    blocker (:func:`move_object`). The caller plans ``j`` again on the new belief."""
+    blocker (:func:`move_object`). When another reconstructed object is in such an object's extraction sweep, the
+    first of that chain (:func:`_movable_first`) is moved instead, out of the same region: the next call, if the
+    caller's budget allows, moves the object itself. The caller plans ``j`` again on the new belief."""
     b = ctx.belief
     codes = np.asarray(order.status_codes(b.status))
     cons_ws = workspace_cons(b)
@@ -468,20 +470,20 @@ def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: Rearran
     whys = []
     for _, k, free in sorted(gains, key=lambda g: (-g[0], g[1]))[: cfg.room_tries]:
         first, why = _movable_first(ctx, k, j, moved, cfg)
-        if why or first != k:
-            whys.append(f"object {k}: {why or f'object {first} is in its way'}")
+        if why:
+            whys.append(f"object {k}: {why}")
             continue
         with ctx.timed("pose_generation"):
             lane = _push_lane(b, j, free, cfg)
-        goal, why = plan_placement(ctx, k, avoid | lane, cfg)
+        goal, why = plan_placement(ctx, first, avoid | lane, cfg)
         if goal is None:
-            whys.append(f"object {k}: {why}")
+            whys.append(f"object {k}: {why}" if first == k else f"object {k}: object {first} in its way: {why}")
             continue
-        why = move_object(ctx, k, goal, cfg)
+        why = move_object(ctx, first, goal, cfg)
         if why:
-            return -1, f"moving object {k} to make room for object {j}: {why}"
-        moved[k] = _xy_yaw(goal.T_world_grid)
-        return k, ""
+            return -1, f"moving object {first} to make room for object {j}: {why}"
+        moved[first] = _xy_yaw(goal.T_world_grid)
+        return first, ""
     return -1, f"no room made for object {j}: " + "; ".join(whys)
 
 
