@@ -388,6 +388,48 @@ def test_make_room_moves_another_object_out_of_the_way_of_a_blocker_with_no_plac
         assert 0.19 < goal.T_world_grid[1, 3] < 0.31
 
 
+def test_make_room_moves_the_first_of_a_chain_in_the_way_of_the_object_it_would_move(paper, monkeypatch):
+    """Three reconstructed boxes; the placement must keep out of everything but a 16 cm strip, where box K stands at
+    the front, and a 15 cm pocket around box M. The large blocker J fits neither with K there, and fits the strip with
+    K gone. Told that M stands in the way of K (``_movable_first(K) = M``), ``make_room`` moves M, not K, within the
+    pocket, with zero ground-truth collisions, and leaves K where it stood (the caller's next round moves K)."""
+    from jaxrecon.planning import rearrange as R
+
+    box = dict(size=(0.06, 0.06, 0.09))
+    objects = (
+        ObjectSpec("box", (0.05, 0.25, 0.046), 0.0, **box),
+        ObjectSpec("box", (0.07, -0.20, 0.046), 0.0, size=(0.10, 0.10, 0.09)),
+        ObjectSpec("box", (0.06, 0.02, 0.046), 0.0, **box),
+    )
+    instance = Instance(name="chain", n_objects=3, level=1, objects=objects)
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        slots = np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)
+        y = np.asarray(ctx.belief.models.T_world_grid)[slots, 1, 3]
+        k, j, m = (int(slots[np.argmin(np.abs(y - want))]) for want in (0.25, -0.20, 0.02))
+        for s in (k, j, m):
+            r = reconstruct(ctx, s)
+            assert r.status == "ok", r.reason
+        ws = ctx.belief.config.workspace
+        avoid = np.ones(ws.shape, bool)
+        avoid[:, 59:75] = False  # the strip, y from 0.19 to 0.35 m
+        avoid[:, 35:50] = False  # the pocket, y from -0.05 to 0.10 m
+        cfg = RearrangeConfig(carry_m=())
+        assert R.plan_placement(ctx, j, avoid, cfg)[0] is None
+        real = R._movable_first
+        monkeypatch.setattr(R, "_movable_first", lambda c, a, b, mv, cf: (m, "") if a == k else real(c, a, b, mv, cf))
+        before = world.truth.object_poses()
+        moved = {}
+        room, why = R.make_room(ctx, j, avoid, moved, cfg)
+        assert room == m, why
+        assert list(moved) == [m]
+        assert world.audit.collisions == [] and world.held is None
+        now = world.truth.object_poses()
+        np.testing.assert_allclose(now[0], before[0], atol=1e-6)  # K has not moved
+        assert -0.05 < now[2][1, 3] < 0.10  # M stays in the pocket ...
+        assert np.linalg.norm(now[2][:2, 3] - before[2][:2, 3]) > 0.01  # ... somewhere else
+
+
 def _box_bottom(spec: ObjectSpec, T_true: np.ndarray) -> float:
     """The true box's lowest corner height, metres."""
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * np.asarray(spec.size)
