@@ -423,15 +423,21 @@ def place_poses(
 def placement_end(ctx: Planner, j: int, goal: PlaceGoal, n_seeds: int) -> np.ndarray | None:
     """``goal.q_end`` for setting ``j`` (not yet picked) down at ``goal``: the end configuration of a
     :func:`family` of the placement whose retreat (rest -> retreat, the rest included) is free with ``j`` at the
-    goal and the cup zone exempt for it (a filter: :func:`place` checks the executed line again), or None. The
-    checker is left configured for the belief."""
+    goal and the cup zone exempt for it, and whose end is free with ``j`` at the goal (filters: :func:`place`
+    checks the executed lines again), or None. Both are checked on the shelf as it is after the placement, where
+    ``j``'s old place is empty: a placement deeper in ``j``'s own lane has its retreat end where ``j`` stands now.
+    The checker is left configured for the belief."""
     b = ctx.belief
-    retreat_free = touch_filter(ctx, set_grid_pose(b, j, goal.T_world_grid), j, b)
-    ctx.checker.update(b)
-    return family(
-        ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free,
-        T_via=goal.T_carry,
-    )  # fmt: skip
+    after = set_grid_pose(b, j, goal.T_world_grid)
+    retreat_free = touch_filter(ctx, after, j, after)
+    ctx.checker.update(after)
+    try:
+        return family(
+            ctx, goal.T_lift, goal.T_out, goal.T_rest, goal.T_retreat, n_seeds, end_walk_free=retreat_free,
+            T_via=goal.T_carry,
+        )  # fmt: skip
+    finally:
+        ctx.checker.update(b)
 
 
 def touch_filter(ctx: Planner, b_touch: Belief, slot: int, b_after: Belief):
