@@ -279,6 +279,39 @@ def test_a_refused_lowering_retracts_out_of_the_shelf_and_puts_the_object_back(p
         assert np.allclose(world.truth.object_poses()[0][:3, 3], ONE_BOX.position, atol=2e-3)  # where it stood
 
 
+def test_a_placement_deeper_in_the_objects_own_lane_is_validated_and_made(paper):
+    """A placement straight behind where the object stands: the placement's retreat ends with the tool where the
+    object stands now, which is empty once it is picked. ``placement_end`` checks the family on the shelf after the
+    placement, so it finds one (on the shelf as it is now, every end configuration would meet the box); the move
+    executes with zero ground-truth collisions and sets the box down there."""
+    from jaxrecon.planning.grasping import place_poses, placement_end
+    from jaxrecon.planning.primitives import grasp_point, tcp_pose
+    from jaxrecon.planning.rearrange import move_object
+
+    instance = Instance(name="one-box", n_objects=1, level=1, objects=(ONE_BOX,))
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        j = int(np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)[0])
+        r = reconstruct(ctx, j)  # its place is seen empty while it is out
+        assert r.status == "ok", r.reason
+        cfg = RearrangeConfig()
+        b = ctx.belief
+        T_grid = np.asarray(b.models.T_world_grid, np.float64)[j]
+        T_tcp_grid = np.linalg.inv(tcp_pose(grasp_point(b, j) - [cfg.standoff_m, 0, 0])) @ T_grid
+        deep = (float(T_grid[0, 3]) + 0.14, float(T_grid[1, 3]), 0.0)
+        goal = place_poses(b, j, ctx.placed_pose(j, deep), T_tcp_grid, cfg, None)
+        assert goal.T_retreat[0, 3] > ONE_BOX.position[0] - 0.025  # the retreat ends where the box stands now
+        q_end = placement_end(ctx, j, goal, cfg.goal_seeds)
+        assert q_end is not None
+        ctx.checker.update(b)
+        assert not np.asarray(ctx.checker.check(q_end[None]).free)[0]  # with the box where it stands now
+        why = move_object(ctx, j, dataclasses.replace(goal, q_end=q_end), cfg)
+        assert why == "", why
+        assert world.audit.collisions == [] and world.held is None
+        np.testing.assert_allclose(world.truth.object_poses()[0][:2, 3], np.asarray(ONE_BOX.position[:2]) + [0.14, 0.0],
+                                   atol=3e-3)  # fmt: skip
+
+
 def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_that_clears_it(paper):
     """With a (pretend) 6 cm wall across the whole opening, no placement is reachable
     at the lift; carried higher, the push lane only meets what reaches above the carried bottom. The placement
