@@ -139,6 +139,51 @@ def test_sampling_is_bounded_distinct_and_uniform():
         P.sample_placements(free[:, :10], 3, jax.random.key(0), yaws, grid)
 
 
+def contact_reference(free: np.ndarray, r: int) -> np.ndarray:
+    """Loops: the number of cells within r (Chebyshev, same yaw) of each cell that are off the map or not free."""
+    K, X, Y = free.shape
+    out = np.zeros(free.shape, int)
+    for k in range(K):
+        for i in range(X):
+            for j in range(Y):
+                for a in range(i - r, i + r + 1):
+                    for b in range(j - r, j + r + 1):
+                        out[k, i, j] += not (0 <= a < X and 0 <= b < Y and free[k, a, b])
+    return out
+
+
+@pytest.mark.parametrize("r", [1, 2])
+def test_contact_scores_match_loops_and_packing_draws_enclosed_first(r):
+    rng = np.random.default_rng(r)
+    free = rng.random((3, 9, 13)) < 0.7
+    np.testing.assert_array_equal(np.asarray(P.contact_scores(jnp.asarray(free), r)), contact_reference(free, r))
+    np.testing.assert_array_equal(
+        np.asarray(jax.jit(P.contact_scores, static_argnames="radius_cells")(jnp.asarray(free), r)),
+        contact_reference(free, r),
+    )
+    # An open floor: the drawn placements go to the corners first, then along the walls, never the middle.
+    grid = VoxelGrid((0.0, -0.4, 0.0), 0.01, (20, 30, 30))
+    free = np.zeros((2, 20, 30), bool)
+    free[:, 2:18, 3:27] = True
+    pri = P.contact_scores(jnp.asarray(free), r)
+    idx, valid = P.sample_placement_indices(jnp.asarray(free), 8, jax.random.key(3), pri)
+    idx = np.asarray(idx)
+    assert bool(np.asarray(valid).all())
+    corners = {(i, j) for i in (2, 17) for j in (3, 26)}
+    assert {(int(i), int(j)) for _, i, j in idx} == corners  # 4 corners x 2 yaws
+    scores = np.asarray(pri)[tuple(idx.T)]
+    assert scores.min() > np.asarray(pri)[free].mean()
+    # Priority never draws a cell outside the free set, and drawing more than there are marks the rest invalid.
+    few = np.zeros((2, 20, 30), bool)
+    few[1, 5, 5] = True
+    idx, valid = P.sample_placement_indices(jnp.asarray(few), 3, jax.random.key(0), P.contact_scores(jnp.asarray(few)))
+    assert np.asarray(valid).tolist() == [True, False, False] and tuple(np.asarray(idx)[0]) == (1, 5, 5)
+    got = P.sample_placements(few, 3, jax.random.key(0), YAWS[:2], grid, priority=P.contact_scores(jnp.asarray(few)))
+    np.testing.assert_allclose(got, P.placements_to_world([[1, 5, 5]], YAWS[:2], grid))
+    with pytest.raises(ShapeError, match="priority"):
+        P.sample_placements(few, 3, jax.random.key(0), YAWS[:2], grid, priority=np.zeros((2, 20, 29), int))
+
+
 def test_input_validation_names_the_argument():
     models, masks, _ = synthetic_models()
     with pytest.raises(ShapeError, match="cmap"):

@@ -269,33 +269,57 @@ def placements_to_world(indices, yaws, workspace: VoxelGrid) -> np.ndarray:
     return np.stack([x, y, yaws[idx[:, 0]]], axis=-1)
 
 
+@jax.jit(static_argnames=("radius_cells",))
+def contact_scores(free: jax.Array, radius_cells: int = 2) -> jax.Array:
+    """(K, X, Y) int32: for each cell of ``free`` (K, X, Y), the number of cells of the (2r+1)^2 window around it,
+    at the same yaw, that are not free placements (cells outside the map count as not free). A placement against
+    a wall or another object scores high, one in the middle of open floor 0: drawing high scores first packs the
+    objects and keeps the open floor whole for later placements."""
+    r = int(radius_cells)
+    K, X, Y = free.shape
+    blocked = jnp.pad(~free, ((0, 0), (r, r), (r, r)), constant_values=True).astype(jnp.int32)
+    rows = sum(jax.lax.slice_in_dim(blocked, a, a + X, axis=1) for a in range(2 * r + 1))
+    return sum(jax.lax.slice_in_dim(rows, b, b + Y, axis=2) for b in range(2 * r + 1))
+
+
 @jax.jit(static_argnames=("n",))
-def sample_placement_indices(free: jax.Array, n: int, rng_key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(n, 3) int32 indices (k, i, j) of n distinct placements drawn uniformly without replacement
-    from ``free`` (K, X, Y), and (n,) bool validity (False rows beyond the free set's size)."""
-    scores = jnp.where(free.reshape(-1), jax.random.uniform(rng_key, (free.size,)), -1.0)
+def sample_placement_indices(
+    free: jax.Array, n: int, rng_key: jax.Array, priority: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """(n, 3) int32 indices (k, i, j) of n distinct placements drawn without replacement from ``free`` (K, X, Y),
+    and (n,) bool validity (False rows beyond the free set's size). Uniformly, or with ``priority`` ((K, X, Y)
+    integers >= 0, e.g. :func:`contact_scores`) the highest priority first, uniformly among equal ones."""
+    u = jax.random.uniform(rng_key, (free.size,))
+    if priority is not None:
+        u = u + jnp.maximum(priority, 0).reshape(-1).astype(jnp.float32)
+    scores = jnp.where(free.reshape(-1), u, -1.0)
     top, flat = jax.lax.top_k(scores, min(n, free.size))
     idx = jnp.stack(jnp.unravel_index(flat, free.shape), axis=-1).astype(jnp.int32)
     return idx, top >= 0.0
 
 
-def sample_placements(free, n: int, rng_key, yaws, workspace: VoxelGrid) -> np.ndarray:
-    """(m, 3) world placements (x, y, yaw), m = min(n, number free), uniform without replacement.
+def sample_placements(free, n: int, rng_key, yaws, workspace: VoxelGrid, priority=None) -> np.ndarray:
+    """(m, 3) world placements (x, y, yaw), m = min(n, number free), without replacement: uniformly, or with
+    ``priority`` the highest first (:func:`sample_placement_indices`).
 
     Args:
       free: (K, X, Y) bool from :func:`free_placements`; yaws: its (K,) yaws; workspace: its grid.
       n: how many to draw; rng_key: a JAX PRNG key.
+      priority: optional (K, X, Y) integers >= 0 (e.g. :func:`contact_scores`).
     """
     free = jnp.asarray(free)
     if free.ndim != 3 or free.dtype != jnp.bool_ or free.shape[1:] != workspace.shape[:2]:
         raise ShapeError(f"free: expected bool (K, {workspace.shape[0]}, {workspace.shape[1]}), got {free.shape}")
     if np.shape(yaws) != (free.shape[0],):
         raise ShapeError(f"yaws: expected shape ({free.shape[0]},), got {np.shape(yaws)}")
+    if priority is not None and np.shape(priority) != free.shape:
+        raise ShapeError(f"priority: expected shape {tuple(free.shape)}, got {np.shape(priority)}")
     if not (isinstance(n, (int, np.integer)) and n >= 0):
         raise ValueError(f"n: expected an int >= 0, got {n!r}")
     if n == 0:
         return np.zeros((0, 3))
-    idx, valid = sample_placement_indices(free, int(n), rng_key)
+    pri = None if priority is None else jnp.asarray(priority, jnp.int32)
+    idx, valid = sample_placement_indices(free, int(n), rng_key, pri)
     return placements_to_world(np.asarray(idx)[np.asarray(valid)], yaws, workspace)
 
 
