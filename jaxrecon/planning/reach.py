@@ -102,6 +102,24 @@ def first_reachable(
     return free, None
 
 
+def placement_priority(belief: Belief, slot: int, free, cfg) -> jnp.ndarray:
+    """(K, X, Y) int32 draw priority of ``slot``'s ``free`` (K, X, Y) placements (``cfg.packing_cells`` = r > 0):
+    first those whose footprint keeps out of every other object's lane (the floor in front of its volume, toward the
+    opening, in the columns it stands in: where a placed object would stand in its extraction sweep), then, among
+    equal ones, the most enclosed (:func:`placement.contact_scores`, at most (2r+1)^2 - 1)."""
+    ws = belief.config.workspace
+    r = int(cfg.packing_cells)
+    kernels = placement.footprints(
+        belief.models, int(slot), jnp.asarray(cfg.yaws), cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief)
+    )
+    cons_ws = np.asarray(volumes.in_workspace(belief.models, volumes.conservative_in_shelf(belief), ws, cover=True))
+    others = (np.asarray(belief.models.label) >= 0) & (np.arange(cons_ws.shape[0]) != int(slot))
+    standing = cons_ws[others].any(axis=(0, 3))  # (X, Y) floor cells under another object
+    lanes = np.flip(np.logical_or.accumulate(np.flip(standing, 0), axis=0), 0)  # at or in front of one, per column
+    clear = placement.free_placements(jnp.asarray(lanes), kernels)
+    return placement.contact_scores(jnp.asarray(free), r) + (2 * r + 1) ** 2 * clear.astype(jnp.int32)
+
+
 def carry_heights(belief: Belief, slot: int, cfg) -> list[float]:
     """The carry heights of ``cfg.carry_m`` (metres above the rest) at which ``slot``'s volume, lifted, keeps
     ``clearance_m`` below the workspace's top (the shelf's ceiling), lowest first."""

@@ -51,7 +51,7 @@ from jaxrecon.planning.primitives import (
     with_grasp_cuts,
     workspace_cons,
 )
-from jaxrecon.planning.reach import carry_heights, first_reachable
+from jaxrecon.planning.reach import carry_heights, first_reachable, placement_priority
 from jaxrecon.planning.sensing import _done, _reset, go_home, holding, settle
 
 
@@ -62,9 +62,10 @@ class RearrangeConfig(GraspConfig):
     #: Yaw angles (radians, relative to the object's current orientation) of the footprint kernels.
     yaws: tuple = (0.0, math.pi / 12, -math.pi / 12, math.pi / 6, -math.pi / 6)
     samples: int = 32  # placements drawn per blocker from the free set
-    #: Placements are drawn most enclosed first: by the number of non-free placements within this many cells (at
-    #: the same yaw, :func:`placement.contact_scores`), at random among equal ones; this packs objects against
-    #: walls and each other and keeps open floor whole for later moves. 0: uniformly from the free set.
+    #: Placements are drawn out of other objects' lanes first, then most enclosed first: by the number of non-free
+    #: placements within this many cells (at the same yaw; :func:`reach.placement_priority`), at random among equal
+    #: ones; this packs objects against walls and each other and keeps open floor whole for later moves, without
+    #: standing in front of other objects. 0: uniformly from the free set.
     packing_cells: int = 2
     ik_tries: int = 8  # of those, at most this many validated by IK (in the order drawn)
     clearance_m: float = 0.01  # obstacles grown by this much in the collision map
@@ -291,10 +292,9 @@ def plan_placement(
     with ctx.timed("pose_generation"):
         heights = carry_heights(b, j, cfg)  # tried in order when nothing is reachable at the lift
         free, carry = first_reachable(b, j, avoid, cfg, ctx.floor_band_m, [None, *heights], obstacles)
-        free = jnp.asarray(free)
-        priority = placement.contact_scores(free, cfg.packing_cells) if cfg.packing_cells > 0 else None
+        priority = placement_priority(b, j, free, cfg) if cfg.packing_cells > 0 and free.any() else None
         drawn = placement.sample_placements(
-            free, cfg.samples, ctx.split_key(), np.asarray(cfg.yaws), b.config.workspace, priority
+            jnp.asarray(free), cfg.samples, ctx.split_key(), np.asarray(cfg.yaws), b.config.workspace, priority
         )
     if len(drawn) == 0:
         tried = f"; none carried {', '.join(f'{h:.2f}' for h in heights)} m high either" if heights else ""
