@@ -305,3 +305,73 @@ def test_sampled_placements_are_free_against_ground_truth(scene, hidden_min_heig
                     assert d > 0, f"slot {slot} at {p} overlaps object {j} (distance {d:.4f} m)"
             checked += 1
     assert checked >= 20, "too few placements to check: the test would be vacuous"
+
+
+def _disc_or_polygon_points(obj, step_m: float = 0.002) -> np.ndarray:
+    """(P, 2) points on a 2 mm grid inside the true footprint (a box's or mesh hull's polygon, a cylinder's disc)."""
+    pts = footprint_polygon(obj)
+    if pts is None:
+        c, r = np.asarray(obj.position[:2]), obj.radius
+        lo, hi = c - r, c + r
+    else:
+        lo, hi = pts.min(0), pts.max(0)
+    g = np.stack(np.meshgrid(*[np.arange(a, b, step_m) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 2)
+    if pts is None:
+        return g[np.linalg.norm(g - np.asarray(obj.position[:2]), axis=1) < obj.radius]
+    edges = np.roll(pts, -1, axis=0) - pts
+    cross = edges[None, :, 0] * (g[:, None, 1] - pts[None, :, 1]) - edges[None, :, 1] * (
+        g[:, None, 0] - pts[None, :, 0]
+    )
+    return g[np.all(cross > 0, axis=1)]
+
+
+def test_placement_priority_puts_placements_out_of_other_objects_lanes_first(scene):
+    """The priority is the contact score plus (2r+1)^2 for a footprint clear of every other object's lane (loops
+    over columns and kernel cells as the oracle); and a placement with the bonus stands, in ground truth, in front
+    of no object the belief knows (no point of it with a point of that object right behind, within 2 mm in y). The
+    free set here is the whole floor, so that some placements overlap objects or stand in front of them."""
+    from jaxrecon.planning import reach
+    from jaxrecon.planning.rearrange import RearrangeConfig
+
+    belief, truth, poses, _ = scene
+    cfg = RearrangeConfig()
+    ws = belief.config.workspace
+    status = np.asarray(order.status_codes(belief.status))
+    known = [int(s) for s in np.flatnonzero(status >= order.PARTIAL)]
+    cons_ws = np.asarray(volumes.in_workspace(belief.models, volumes.conservative_in_shelf(belief), ws, cover=True))
+    checked = 0
+    for slot in [s for s in known if status[s] >= order.REVEALED]:
+        kernels = np.asarray(
+            P.footprints(belief.models, slot, cfg.yaws, cell_m=ws.voxel_m, masks=volumes.plausible_volumes(belief))
+        )
+        free = np.asarray(P.free_placements(np.zeros(ws.shape[:2], bool), kernels))  # the whole floor
+        assert free.any()
+        pri = np.asarray(reach.placement_priority(belief, slot, free, cfg))
+        lanes = np.zeros(ws.shape[:2], bool)
+        for o in known:
+            if o != slot:
+                for j in range(ws.shape[1]):
+                    xs = np.flatnonzero(cons_ws[o][:, j].any(axis=1))
+                    lanes[: xs.max() + 1 if xs.size else 0, j] = True
+        side = (2 * cfg.packing_cells + 1) ** 2
+        want = contact_reference(free, cfg.packing_cells) + side * free_reference(lanes, kernels)
+        np.testing.assert_array_equal(pri, want)
+        bonus = np.argwhere(free & (pri >= side))
+        assert 0 < len(bonus) < free.sum(), "the bonus must split the free placements for the test to mean anything"
+        T_grid = np.asarray(belief.models.T_world_grid[slot], np.float64)
+        for idx in bonus[np.random.default_rng(slot).permutation(len(bonus))[:25]]:
+            p = P.placements_to_world(idx[None], cfg.yaws, ws)[0]
+            T_obj = P.placed_pose(T_grid, p) @ np.linalg.inv(T_grid) @ poses[slot]
+            moved = dataclasses.replace(
+                truth[slot], position=tuple(T_obj[:3, 3]), yaw=math.atan2(T_obj[1, 0], T_obj[0, 0])
+            )
+            mine = _disc_or_polygon_points(moved)
+            for o in known:
+                if o == slot:
+                    continue
+                theirs = _disc_or_polygon_points(truth[o])
+                near_y = np.abs(mine[:, None, 1] - theirs[None, :, 1]) < 0.002
+                behind = theirs[None, :, 0] > mine[:, None, 0]
+                assert not (near_y & behind).any(), f"slot {slot} at {p} stands in front of object {o}"
+            checked += 1
+    assert checked >= 10
