@@ -140,13 +140,14 @@ def test_sampling_is_bounded_distinct_and_uniform():
 
 
 def contact_reference(free: np.ndarray, r: int) -> np.ndarray:
-    """Loops: the number of cells within r (Chebyshev, same yaw) of each cell that are off the map or not free."""
+    """Loops: the number of cells at or up to r rows behind each cell and within r columns (same yaw) that are off
+    the map or not free."""
     K, X, Y = free.shape
     out = np.zeros(free.shape, int)
     for k in range(K):
         for i in range(X):
             for j in range(Y):
-                for a in range(i - r, i + r + 1):
+                for a in range(i, i + r + 1):
                     for b in range(j - r, j + r + 1):
                         out[k, i, j] += not (0 <= a < X and 0 <= b < Y and free[k, a, b])
     return out
@@ -161,7 +162,7 @@ def test_contact_scores_match_loops_and_packing_draws_enclosed_first(r):
         np.asarray(jax.jit(P.contact_scores, static_argnames="radius_cells")(jnp.asarray(free), r)),
         contact_reference(free, r),
     )
-    # An open floor: the drawn placements go to the corners first, then along the walls, never the middle.
+    # An open floor: the drawn placements go to the back corners first, then along the back wall.
     grid = VoxelGrid((0.0, -0.4, 0.0), 0.01, (20, 30, 30))
     free = np.zeros((2, 20, 30), bool)
     free[:, 2:18, 3:27] = True
@@ -169,8 +170,8 @@ def test_contact_scores_match_loops_and_packing_draws_enclosed_first(r):
     idx, valid = P.sample_placement_indices(jnp.asarray(free), 8, jax.random.key(3), pri)
     idx = np.asarray(idx)
     assert bool(np.asarray(valid).all())
-    corners = {(i, j) for i in (2, 17) for j in (3, 26)}
-    assert {(int(i), int(j)) for _, i, j in idx} == corners  # 4 corners x 2 yaws
+    drawn = {(int(i), int(j)) for _, i, j in idx}
+    assert {(17, 3), (17, 26)} <= drawn and all(i == 17 for i, _ in drawn)  # the 2 back corners x 2 yaws, then beside
     scores = np.asarray(pri)[tuple(idx.T)]
     assert scores.min() > np.asarray(pri)[free].mean()
     # Priority never draws a cell outside the free set, and drawing more than there are marks the rest invalid.

@@ -271,14 +271,15 @@ def placements_to_world(indices, yaws, workspace: VoxelGrid) -> np.ndarray:
 
 @jax.jit(static_argnames=("radius_cells",))
 def contact_scores(free: jax.Array, radius_cells: int = 2) -> jax.Array:
-    """(K, X, Y) int32: for each cell of ``free`` (K, X, Y), the number of cells of the (2r+1)^2 window around it,
-    at the same yaw, that are not free placements (cells outside the map count as not free). A placement against
-    a wall or another object scores high, one in the middle of open floor 0: drawing high scores first packs the
-    objects and keeps the open floor whole for later placements."""
+    """(K, X, Y) int32: for each cell (i, j) of ``free`` (K, X, Y), the number of cells of the window at and behind it
+    (rows i to i + r, toward the back wall; columns j - r to j + r), at the same yaw, that are not free placements
+    (cells outside the map count as not free); at most (r + 1)(2r + 1) - 1. A placement against the back or a side
+    wall or another object behind or beside it scores high, one in open floor 0; the opening side does not count, so
+    that drawing high scores first packs objects from the back and keeps the open floor in front whole."""
     r = int(radius_cells)
     K, X, Y = free.shape
     blocked = jnp.pad(~free, ((0, 0), (r, r), (r, r)), constant_values=True).astype(jnp.int32)
-    rows = sum(jax.lax.slice_in_dim(blocked, a, a + X, axis=1) for a in range(2 * r + 1))
+    rows = sum(jax.lax.slice_in_dim(blocked, a, a + X, axis=1) for a in range(r, 2 * r + 1))
     return sum(jax.lax.slice_in_dim(rows, b, b + Y, axis=2) for b in range(2 * r + 1))
 
 

@@ -106,7 +106,7 @@ def placement_priority(belief: Belief, slot: int, free, cfg) -> jnp.ndarray:
     """(K, X, Y) int32 draw priority of ``slot``'s ``free`` (K, X, Y) placements (``cfg.packing_cells`` = r > 0):
     first those whose footprint keeps out of every other object's lane (the floor in front of its volume, toward the
     opening, in the columns it stands in: where a placed object would stand in its extraction sweep), then, among
-    equal ones, the most enclosed (:func:`placement.contact_scores`, at most (2r+1)^2 - 1)."""
+    equal ones, the most enclosed from behind and the sides (:func:`placement.contact_scores`, below (2r+1)^2)."""
     ws = belief.config.workspace
     r = int(cfg.packing_cells)
     kernels = placement.footprints(
