@@ -79,6 +79,9 @@ class RearrangeConfig(GraspConfig):
     #: Heights (metres above the rest) at which an object is carried in over lower objects when no placement is
     #: reachable at its lift (:func:`carry_heights`, :attr:`grasping.PlaceGoal.T_carry`); () never.
     carry_m: tuple = (0.04, 0.06, 0.08, 0.10, 0.12, 0.14)
+    #: Place a blocker out of the sweeps of the blockers still to move after it when it can be (else anywhere outside
+    #: the target's region); False: anywhere outside the target's region.
+    keep_out_of_lanes: bool = True
     #: Leave a reconstructed object that meets only the vision cone where it is when it has no placement (module
     #: docs); False: ``rearrange`` fails then.
     keep_cone_blockers: bool = True
@@ -117,6 +120,15 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
     ws = belief.config.workspace
     vol = _centre_sampled(belief)[i]
     seen = _slot_in_workspace(belief, volumes.optimistic(belief.models), i)
+    cone = vision_cone(ws.centres_np(), ws.voxel_m, seen, camera) & ~vol & ~seen
+    return sweep_volume(belief, i, lift_m, corridor_m, vol), cone
+
+
+def sweep_volume(belief: Belief, i: int, lift_m: float = 0.02, corridor_m: float = TOOL_CORRIDOR_M, vol=None):
+    """(X, Y, Z) bool: the sweep of :func:`sweep_and_cone` alone (``vol``: ``i``'s centre-sampled plausible volume
+    on the workspace, when the caller has it)."""
+    ws = belief.config.workspace
+    vol = _centre_sampled(belief)[i] if vol is None else vol
     k = math.ceil(lift_m / ws.voxel_m - 1e-9)
     front = _row_fronts(vol, _slot_in_workspace(belief, volumes.surface_evidence(belief.models), i))
     lifted = np.full_like(front, -1)
@@ -126,8 +138,7 @@ def sweep_and_cone(belief: Belief, camera: CameraInfo, i: int, lift_m: float = 0
     face = grasp_point(belief, i)
     if face is not None and corridor_m > 0:
         sweep |= tool_corridor(ws.centres_np(), ws.voxel_m, face, lift_m, corridor_m)
-    cone = vision_cone(ws.centres_np(), ws.voxel_m, seen, camera) & ~vol & ~seen
-    return sweep, cone
+    return sweep
 
 
 def tool_corridor(
@@ -386,6 +397,8 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         j, why = _movable_first(ctx, first, i, moved, cfg)
         goal = None
         if not why:
+            goal = _out_of_lanes(ctx, j, [k for k in now if k != j], sweep | cone | cons_ws[i], cfg)
+        if not why and goal is None:
             goal, why = _placement_or_room(ctx, j, sweep | cone | cons_ws[i], moved, room, cfg)
             if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
                 continue
@@ -400,6 +413,16 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
                          **details)  # fmt: skip
         moved[j] = _xy_yaw(goal.T_world_grid)
     return _done(ctx, "failed", f"blockers of object {i} remain after {bound} moves", t0, **details)
+
+
+def _out_of_lanes(ctx: Planner, j: int, others: list, avoid: np.ndarray, cfg: RearrangeConfig) -> PlaceGoal | None:
+    """A placement of ``j`` (:func:`plan_placement`) outside ``avoid`` and out of the sweeps of ``others`` (the
+    blockers still to move after it: set down there, ``j`` would be in their way), or None (none, or no others)."""
+    if not others or not cfg.keep_out_of_lanes:
+        return None
+    with ctx.timed("pose_generation"):
+        lanes = np.any([sweep_volume(ctx.belief, k, cfg.lift_m) for k in others], axis=0)
+    return plan_placement(ctx, j, avoid | lanes, cfg)[0]
 
 
 def _placement_or_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, room: list, cfg: RearrangeConfig):
