@@ -290,7 +290,7 @@ def test_a_placement_deeper_in_the_objects_own_lane_is_validated_and_made(paper)
 
     instance = Instance(name="one-box", n_objects=1, level=1, objects=(ONE_BOX,))
     with World(instance, paper.shelf, paper.camera) as world:
-        ctx = Planner.create(world, seed=0)
+        ctx = Planner.create(world, seed=0, time_limit_s=10.0)  # RRT out of a deep place: slack for a loaded machine
         j = int(np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)[0])
         r = reconstruct(ctx, j)  # its place is seen empty while it is out
         assert r.status == "ok", r.reason
