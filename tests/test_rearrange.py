@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -380,6 +381,50 @@ def test_a_low_wall_across_the_shelf_is_passed_over_at_the_lowest_carry_height_t
         now = world.truth.object_poses()[0]
         np.testing.assert_allclose(now[:3, 3], expected[:3, 3], atol=3e-3)  # where planned, within IK error
         assert abs(now[2, 3] - z0) < 2e-3  # set down on the floor
+
+
+def test_a_blocker_is_placed_out_of_the_sweeps_of_the_blockers_still_to_move(paper):
+    """Two reconstructed boxes; J may stay in a strip around K, where it fits only in front of K (in K's lane), or in
+    a pocket at the side wall: J's placement out of K's lane (``_out_of_lanes``, uniform draws) keeps its volume out
+    of K's sweep volume, though most of its free placements lie in that lane; with no other blocker, or the option
+    off, there is no such tier (None)."""
+    from jaxrecon.perception import volumes
+    from jaxrecon.planning import placement
+    from jaxrecon.planning import rearrange as R
+    from jaxrecon.planning.primitives import set_grid_pose, workspace_cons
+
+    box = dict(size=(0.06, 0.06, 0.09))
+    objects = (ObjectSpec("box", (0.20, 0.0, 0.046), 0.0, **box), ObjectSpec("box", (0.06, -0.20, 0.046), 0.0, **box))
+    instance = Instance(name="lanes", n_objects=2, level=1, objects=objects)
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        slots = np.flatnonzero(np.asarray(ctx.belief.models.label) >= 0)
+        y = np.asarray(ctx.belief.models.T_world_grid)[slots, 1, 3]
+        k, j = int(slots[np.argmax(y)]), int(slots[np.argmin(y)])
+        for s in (j, k):
+            r = reconstruct(ctx, s)
+            assert r.status == "ok", r.reason
+        ws = ctx.belief.config.workspace
+        cfg = RearrangeConfig(packing_cells=0)  # uniform draws: the lanes are this tier's alone
+        avoid = np.ones(ws.shape, bool)
+        avoid[:, 29:53] = False  # a 24 cm strip around K (y from -0.11 to 0.13 m): J fits there only in front of K
+        avoid[19:, 69:] = False  # and a pocket in the back corner (x from 0.19 m, y from 0.29 m)
+        lane = R.sweep_volume(ctx.belief, k, cfg.lift_m)
+        free = reachable_placements(ctx.belief, j, avoid, cfg)
+        kernels = placement.footprints(
+            ctx.belief.models, j, cfg.yaws, cell_m=ws.voxel_m, masks=volumes.plausible_volumes(ctx.belief)
+        )
+        in_lane = int((free & ~np.asarray(placement.free_placements(lane.any(axis=2), kernels))).sum())
+        assert 3 * in_lane > 2 * free.sum(), f"{in_lane} of {int(free.sum())} meet K's lane: too few to test"
+        for seed in range(4):
+            ctx.rng, ctx.key = np.random.default_rng(seed), jax.random.key(seed)
+            goal = R._out_of_lanes(ctx, j, [k], avoid, cfg)
+            assert goal is not None
+            placed = workspace_cons(set_grid_pose(ctx.belief, j, goal.T_world_grid))[j]
+            assert placed.any() and not (placed & lane).any() and not (placed & avoid).any()
+        assert R._out_of_lanes(ctx, j, [], avoid, cfg) is None
+        assert R._out_of_lanes(ctx, j, [k], avoid, dataclasses.replace(cfg, keep_out_of_lanes=False)) is None
+        assert world.audit.motions > 0 and world.audit.collisions == []
 
 
 def test_make_room_moves_another_object_out_of_the_way_of_a_blocker_with_no_placement(paper):
