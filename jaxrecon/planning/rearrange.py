@@ -15,8 +15,10 @@ placement, even after making room, is left where it is when ``RearrangeConfig.ke
 (``details["cone_kept"]``): the cone asks for visibility, not safety, so the extraction stays as safe, and the
 occlusion the kept object leaves is revealed later by the algorithm's reveal moves (or the trial ends with it
 reported). A placed object keeps out only of the part of that region it can meet where it stands
-(:func:`reach.meetable`: the region's voxels wholly above the object's top do not block its placement). All loops
-are bounded.
+(:func:`reach.meetable`: the region's voxels wholly above the object's top do not block its placement). A blocker is
+placed out of the sweeps of the blockers still to move after it when it can be (``RearrangeConfig.keep_out_of_lanes``),
+and placements are drawn out of other objects' lanes first, then packed from the back
+(:func:`reach.placement_priority`, ``RearrangeConfig.packing_cells``). All loops are bounded.
 """
 
 from __future__ import annotations
