@@ -398,10 +398,11 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         keepable = cfg.keep_cone_blockers and first in now_details["cone_only"]
         j, why = _movable_first(ctx, first, i, moved, cfg)
         goal = None
+        region = sweep | cone | cons_ws[i]  # where a placed blocker must not stay
         if not why:
-            goal = _out_of_lanes(ctx, j, [k for k in now if k != j], sweep | cone | cons_ws[i], cfg)
+            goal = _out_of_lanes(ctx, j, [k for k in now if k != j], region, cfg)
         if not why and goal is None:
-            goal, why = _placement_or_room(ctx, j, sweep | cone | cons_ws[i], moved, room, cfg)
+            goal, why = _placement_or_room(ctx, j, region, moved, room, cfg)
             if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
                 continue
         if goal is None and keepable:  # no way to move it: leave it in the cone
