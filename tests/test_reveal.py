@@ -103,7 +103,7 @@ def test_with_no_placement_out_of_the_whole_cone_an_object_in_front_goes_out_of_
         return out
 
     def whole_cone_fails(ctx, j, avoid, cfg, *args, **kwargs):
-        if avoid is firsts[-1]:
+        if np.all(avoid[firsts[-1]]):  # a region that keeps out of the whole cone (also with lanes added)
             return None, f"no free placement of object {j} (the test's)"
         return real_plan(ctx, j, avoid, cfg, *args, **kwargs)
 
@@ -189,3 +189,51 @@ def test_with_several_objects_in_front_and_no_floor_reveal_peeks_behind_each_onc
         after = truth.object_poses()
         for o in (0, 1, 2):
             assert np.linalg.norm(after[o][:3, 3] - before[o][:3, 3]) < 0.002, o
+
+
+def test_the_first_of_a_chain_moved_for_an_object_in_front_is_placed_out_of_that_objects_sweep(paper, monkeypatch):
+    """The jointly hidden box, with a fourth reconstructed box off to the side, told to stand in the way of the
+    front-most box in front (``_blocking_chain`` gives [that box, the fourth]): ``reveal`` moves the fourth box
+    first, and every placement planned for it keeps out of the sweep of the box it was moved for (it would still be
+    in that box's way, and a moved object is not moved again); the first box in front moved keeps out of the other
+    one's sweep (the out-of-lanes tier); zero ground-truth collisions, and the hidden box is revealed."""
+    side = ObjectSpec("box", (0.08, 0.27, 0.046), 0.0, size=(0.05, 0.05, 0.09))
+    instance = Instance(name="jointly-hidden-chain", n_objects=4, level=2, objects=(LEFT, RIGHT, BEHIND, side))
+    real_chain, real_plan = R._blocking_chain, rearrange.plan_placement
+    told, plans = [], []
+
+    def chain(ctx, j, i, moved, cfg):
+        if not told:
+            told.append(j)
+            return [j, m], ""
+        return real_chain(ctx, j, i, moved, cfg)
+
+    def plan(ctx, j, avoid, cfg, *args, **kwargs):
+        plans.append((j, avoid, ctx.belief))
+        return real_plan(ctx, j, avoid, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(R, "_blocking_chain", chain)
+    for module in (R, rearrange):
+        monkeypatch.setattr(module, "plan_placement", plan)
+    with World(instance, paper.shelf, paper.camera) as world:
+        ctx = Planner.create(world, seed=0)
+        known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 4)
+        y = np.asarray(ctx.belief.models.T_world_grid)[:, 1, 3]
+        m = max(known, key=lambda s: y[s])  # the fourth box, at y = 0.27 m
+        r = R.reveal(ctx, k)
+        assert world.audit.collisions == []
+        assert r.status == "ok", r.reason
+        fronts = r.details["fronts"]
+        assert m not in fronts and told and told[0] in fronts
+        assert list(r.details["moved"])[0] == m, r.details
+        ours = [(a, b) for j, a, b in plans if j == m]
+        assert ours
+        for avoid, belief in ours:
+            lane = rearrange.sweep_volume(belief, told[0], RearrangeConfig().lift_m)
+            assert lane.any() and np.all(avoid[lane])
+        other = [f for f in fronts if f != told[0]]
+        firsts = [(a, b) for j, a, b in plans if j == told[0]][:1]  # the first front moved, its first plan
+        if other and firsts:
+            lane = rearrange.sweep_volume(firsts[0][1], other[0], RearrangeConfig().lift_m)
+            assert np.all(firsts[0][0][lane])
+        assert codes(ctx)[k] == order.REVEALED

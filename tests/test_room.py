@@ -100,8 +100,9 @@ def test_make_room_moves_another_object_out_of_the_way_of_a_blocker_with_no_plac
 def test_make_room_moves_the_first_of_a_chain_in_the_way_of_the_object_it_would_move(paper, monkeypatch):
     """Three reconstructed boxes; the placement must keep out of everything but a 16 cm strip, where box K stands at
     the front, and a 15 cm pocket around box M. The large blocker J fits neither with K there, and fits the strip with
-    K gone. Told that M stands in the way of K (``_movable_first(K) = M``), ``make_room`` moves M, not K, within the
-    pocket, with zero ground-truth collisions, and leaves K where it stood (the caller's next round moves K)."""
+    K gone. Told that M stands in the way of K (``_blocking_chain(K) = [K, M]``), ``make_room`` moves M, not K, within
+    the pocket and out of K's sweep, with zero ground-truth collisions, and leaves K where it stood (the caller's next
+    round moves K)."""
     objects = ((0.05, 0.25, BOX), (0.07, -0.20, (0.10, 0.10, 0.09)), (0.06, 0.02, BOX))
     with reconstructed_boxes(paper, "chain", objects, order_y=(0.25, -0.20, 0.02)) as (world, ctx, (k, j, m)):
         ws = ctx.belief.config.workspace
@@ -110,8 +111,11 @@ def test_make_room_moves_the_first_of_a_chain_in_the_way_of_the_object_it_would_
         avoid[:, 35:50] = False  # the pocket, y from -0.05 to 0.10 m
         cfg = RearrangeConfig(carry_m=())
         assert R.plan_placement(ctx, j, avoid, cfg)[0] is None
-        real = R._movable_first
-        monkeypatch.setattr(R, "_movable_first", lambda c, a, b, mv, cf: (m, "") if a == k else real(c, a, b, mv, cf))
+        real = R._blocking_chain
+        monkeypatch.setattr(
+            R, "_blocking_chain", lambda c, a, b, mv, cf: ([k, m], "") if a == k else real(c, a, b, mv, cf)
+        )
+        lane = R.sweep_volume(ctx.belief, k, cfg.lift_m)
         before = world.truth.object_poses()
         moved = {}
         room, why = R.make_room(ctx, j, avoid, moved, cfg)
@@ -122,3 +126,4 @@ def test_make_room_moves_the_first_of_a_chain_in_the_way_of_the_object_it_would_
         np.testing.assert_allclose(now[0], before[0], atol=1e-6)  # K has not moved
         assert -0.05 < now[2][1, 3] < 0.10  # M stays in the pocket ...
         assert np.linalg.norm(now[2][:2, 3] - before[2][:2, 3]) > 0.01  # ... somewhere else
+        assert not (workspace_cons(ctx.belief)[m] & lane).any()  # out of K's sweep

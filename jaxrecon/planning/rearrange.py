@@ -396,11 +396,14 @@ def rearrange(ctx: Planner, i: int, cfg: RearrangeConfig = RearrangeConfig()) ->
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in now}
         first = min(now, key=lambda s: front[s])
         keepable = cfg.keep_cone_blockers and first in now_details["cone_only"]
-        j, why = _movable_first(ctx, first, i, moved, cfg)
+        chain, why = _blocking_chain(ctx, first, i, moved, cfg)
+        j = chain[-1] if chain else first
         goal = None
         region = sweep | cone | cons_ws[i]  # where a placed blocker must not stay
         if not why:
-            goal = _out_of_lanes(ctx, j, [k for k in now if k != j], region, cfg)
+            with ctx.timed("pose_generation"):
+                region = region | chain_lanes(ctx.belief, chain, cfg)
+            goal = _out_of_lanes(ctx, j, [k for k in now if k not in chain], region, cfg)
         if not why and goal is None:
             goal, why = _placement_or_room(ctx, j, region, moved, room, cfg)
             if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
@@ -481,8 +484,9 @@ def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: Rearran
     such placements first, at most ``cfg.room_tries``. Each is placed outside ``avoid`` and out of the lane of the
     front-most of ``j``'s placements that its going opens (:func:`_push_lane`), validated by IK, and moved like a
     blocker (:func:`move_object`). When another reconstructed object is in such an object's extraction sweep, the
-    first of that chain (:func:`_movable_first`) is moved instead, out of the same region: the next call, if the
-    caller's budget allows, moves the object itself. The caller plans ``j`` again on the new belief."""
+    first of that chain (:func:`_blocking_chain`) is moved instead, out of the same region and of the chain's sweeps
+    (:func:`chain_lanes`): the next call, if the caller's budget allows, moves the object itself. The caller plans
+    ``j`` again on the new belief."""
     b = ctx.belief
     codes = np.asarray(order.status_codes(b.status))
     cons_ws = workspace_cons(b)
@@ -501,12 +505,13 @@ def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: Rearran
         return -1, f"no other object's move opens a placement of object {j}"
     whys = []
     for _, k, free in sorted(gains, key=lambda g: (-g[0], g[1]))[: cfg.room_tries]:
-        first, why = _movable_first(ctx, k, j, moved, cfg)
+        chain, why = _blocking_chain(ctx, k, j, moved, cfg)
         if why:
             whys.append(f"object {k}: {why}")
             continue
+        first = chain[-1]
         with ctx.timed("pose_generation"):
-            lane = _push_lane(b, j, free, cfg)
+            lane = _push_lane(b, j, free, cfg) | chain_lanes(b, chain, cfg)
         goal, why = plan_placement(ctx, first, avoid | lane, cfg)
         if goal is None:
             whys.append(f"object {k}: {why}" if first == k else f"object {k}: object {first} in its way: {why}")
@@ -519,10 +524,10 @@ def make_room(ctx: Planner, j: int, avoid: np.ndarray, moved: dict, cfg: Rearran
     return -1, f"no room made for object {j}: " + "; ".join(whys)
 
 
-def _movable_first(ctx: Planner, j: int, i: int, moved: dict, cfg: RearrangeConfig) -> tuple[int, str]:
-    """(the object to move first so that blocker ``j`` can be moved, ""), or (-1, why none can): ``j`` itself
-    when its extraction sweep is clear, else, following "the sweep of ``j`` meets ``k``", the first object of
-    the chain whose sweep is clear. Every object met must be reconstructed, not ``i``, not already moved."""
+def _blocking_chain(ctx: Planner, j: int, i: int, moved: dict, cfg: RearrangeConfig) -> tuple[list, str]:
+    """(the chain ``[j, ..., first]``, "") where each object's extraction sweep meets the next and the last's is
+    clear: ``first`` is the object to move first so that blocker ``j`` can be moved (``[j]`` when ``j``'s own sweep
+    is clear); or ([], why none can). Every object met must be reconstructed, not ``i``, not already moved."""
     codes = np.asarray(order.status_codes(ctx.belief.status))
     chain = [j]
     for _ in range(ctx.belief.config.n_max):
@@ -531,11 +536,21 @@ def _movable_first(ctx: Planner, j: int, i: int, moved: dict, cfg: RearrangeConf
             with_grasp_cuts(ctx.belief, k, cfg.assumed_max_depth_m), k, cfg.lift_m, ctx.floor_band_m
         )
         if why or hidden:
-            return -1, f"blocker {j} cannot be moved now: object {k}: {why or f'{hidden} never-observed-free cubes'}"
+            return [], f"blocker {j} cannot be moved now: object {k}: {why or f'{hidden} never-observed-free cubes'}"
         if not met:
-            return k, ""
+            return chain, ""
         bad = [m for m in met if m == i or m in chain or m in moved or codes[m] != order.RECONSTRUCTED]
         if bad:
-            return -1, f"blocker {j} cannot be moved now: the extraction sweep of object {k} meets objects {met}"
+            return [], f"blocker {j} cannot be moved now: the extraction sweep of object {k} meets objects {met}"
         chain.append(met[0])
-    return -1, f"blocker {j} cannot be moved now: a chain of {len(chain)} objects in each other's way"
+    return [], f"blocker {j} cannot be moved now: a chain of {len(chain)} objects in each other's way"
+
+
+def chain_lanes(belief: Belief, chain: list, cfg: RearrangeConfig) -> np.ndarray:
+    """(X, Y, Z) bool: the sweep volumes (:func:`sweep_volume`) of every object of ``chain`` (:func:`_blocking_chain`)
+    but its last, the one moved first. That object must be placed out of them, or it is still in the way of the
+    objects it was moved for (and, moved once, cannot be moved again); all False for a chain of one."""
+    lanes = np.zeros(belief.config.workspace.shape, bool)
+    for k in chain[:-1]:
+        lanes |= sweep_volume(belief, k, cfg.lift_m)
+    return lanes

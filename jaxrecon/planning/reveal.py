@@ -1,18 +1,20 @@
 """``reveal(k)`` (the paper's vis_rearrange): move the reconstructed objects in front of the partly revealed object
 ``k`` out of its way, so that the camera sees more of it.
 
-Each object in front (front-most first, a blocker's own blockers first, as in :func:`rearrange.rearrange`) goes
-to a placement outside ``k``'s conservative volume and outside the lines of sight to it (its vision cone,
-:func:`rearrange.vision_cone`). A partly revealed object's volume holds all the space it may fill, often a long
-shadow, and the lines of sight to all of it can cover much of the floor in front. When an object has no such
-placement, it is placed out of the lines of sight to ``k``'s seen part, grown by a voxel
-(``RearrangeConfig.reveal_seen_cone``): it then no longer stands where it hides what was seen of ``k``, so moving
-it shows the camera the part of ``k`` it hid, and ``k``'s status is decided again from the new frame. When that
-fails too, another reconstructed object may first be moved out of its way (:func:`rearrange.make_room`, at most
-``cfg.room_moves`` such moves). When no room can be made either, the object in front is taken out, held aside and
-put back where it stood (:func:`peek`, ``RearrangeConfig.reveal_peek``): that needs no floor, and the camera sees
-``k`` and the space the object hid while it is out. All loops are bounded. Only the placements' regions differ:
-every motion is planned and checked as in :func:`rearrange.rearrange`.
+Each object in front (front-most first, a blocker's own blockers first, as in :func:`rearrange.rearrange`) goes to a
+placement outside ``k``'s conservative volume and outside the lines of sight to it (its vision cone,
+:func:`rearrange.vision_cone`), out of the sweeps of the objects in front still to move when it can be
+(``RearrangeConfig.keep_out_of_lanes``). An object moved first because it stands in the way of one in front always
+keeps out of the sweeps of the chain it was moved for (:func:`rearrange.chain_lanes`). A partly revealed object's
+volume holds all the space it may fill, often a long shadow, and the lines of sight to all of it can cover much of
+the floor in front. When an object has no such placement, it is placed out of the lines of sight to ``k``'s seen
+part, grown by a voxel (``RearrangeConfig.reveal_seen_cone``): it then no longer stands where it hides what was seen
+of ``k``, so moving it shows the camera the part of ``k`` it hid, and ``k``'s status is decided again from the new
+frame. When that fails too, another reconstructed object may first be moved out of its way
+(:func:`rearrange.make_room`, at most ``cfg.room_moves`` such moves). When no room can be made either, the object in
+front is taken out, held aside and put back where it stood (:func:`peek`, ``RearrangeConfig.reveal_peek``): that
+needs no floor, and the camera sees ``k`` and the space the object hid while it is out. All loops are bounded. Only
+the placements' regions differ: every motion is planned and checked as in :func:`rearrange.rearrange`.
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ from jaxrecon.planning.grasping import pick, put_back, recovery_note
 from jaxrecon.planning.primitives import Planner, PrimitiveResult, grasp_point, workspace_cons
 from jaxrecon.planning.rearrange import (
     RearrangeConfig,
+    _blocking_chain,
     _grow_yz,
-    _movable_first,
+    _out_of_lanes,
     _placement_or_room,
     _slot_in_workspace,
     _xy_yaw,
+    chain_lanes,
     move_object,
     plan_placement,
     vision_cone,
@@ -127,10 +131,16 @@ def reveal(ctx: Planner, k: int, cfg: RearrangeConfig = RearrangeConfig()) -> Pr
             cons_ws = workspace_cons(ctx.belief)
             regions = reveal_regions(ctx, k, cfg)
         front = {j: float(np.argmax(cons_ws[j].any(axis=(1, 2)))) for j in todo}
-        j, why = _movable_first(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
+        chain, why = _blocking_chain(ctx, min(todo, key=lambda s: front[s]), k, moved, cfg)
         if why:
             return _done(ctx, "failed", why, t0, **info)
-        goal, why = _placement(ctx, j, regions, moved, room, narrowed, cfg)
+        j = chain[-1]
+        with ctx.timed("pose_generation"):
+            lanes = chain_lanes(ctx.belief, chain, cfg)
+        regions = [r | lanes for r in regions]
+        goal = _out_of_lanes(ctx, j, [f for f in todo if f not in chain], regions[0], cfg)
+        if goal is None:
+            goal, why = _placement(ctx, j, regions, moved, room, narrowed, cfg)
         if goal is None and not why:  # another object moved out of j's way: plan j again on the next round
             continue
         if goal is None and cfg.reveal_peek and j in fronts:  # no floor for j: look behind it, put it back
