@@ -237,3 +237,30 @@ def test_the_first_of_a_chain_moved_for_an_object_in_front_is_placed_out_of_that
             lane = rearrange.sweep_volume(firsts[0][1], other[0], RearrangeConfig().lift_m)
             assert np.all(firsts[0][0][lane])
         assert codes(ctx)[k] == order.REVEALED
+
+
+def test_peeks_behind_each_of_two_objects_in_front_reveal_the_object_over_the_two_frames(paper, monkeypatch):
+    """The jointly hidden box with no floor for either box in front: no single frame shows all of it (each peek takes
+    out one box), so without the belief's pixel history (:mod:`jaxrecon.perception.history`) the two peeks leave it
+    partly revealed; with it, the frames together show where it ends and it is revealed; zero collisions."""
+    from jaxrecon.perception import history
+
+    for module in (R, rearrange):
+        monkeypatch.setattr(
+            module, "plan_placement", lambda ctx, j, *a, **k: (None, f"no free placement of {j} (the test's)")
+        )
+    instance = Instance(name="jointly-hidden", n_objects=3, level=2, objects=(LEFT, RIGHT, BEHIND))
+    cfg = dataclasses.replace(RearrangeConfig(), room_moves=0)
+    for keep in (False, True):
+        with World(instance, paper.shelf, paper.camera) as world:
+            ctx = Planner.create(world, seed=0)
+            assert ctx.belief.history.image_shape == ctx.belief.config.image_shape
+            known, k = mark_all_but_the_hidden_one_reconstructed(ctx, 3)
+            if not keep:
+                empty = history.PixelHistory.empty(ctx.belief.config.n_max, (0, 0))
+                ctx.belief = dataclasses.replace(ctx.belief, history=empty)
+            r = R.reveal(ctx, k, cfg)
+            assert world.audit.collisions == [] and ctx.held_slot is None
+            assert sorted(r.details["peeked"]) == sorted(r.details["fronts"]) and len(r.details["fronts"]) == 2
+            assert (r.status == "ok") == keep, r.reason
+            assert (codes(ctx)[k] == order.REVEALED) == keep

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxrecon.env import CameraInfo, ShapeError, ShelfGeometry
-from jaxrecon.perception import convexity, occlusion, order, tsdf
+from jaxrecon.perception import convexity, history, occlusion, order, tsdf
 from jaxrecon.perception.grid import VoxelGrid
 
 
@@ -54,6 +54,10 @@ class PerceptionConfig:
         top lies outside its projection), and a reconstructed object's own free voxels. False for general
         shapes (meshes such as YCB models: a bottle's neck, a ball's bulge): the cut keeps only what the other
         objects' footprints and ``min_gap_m`` exclude (their projections are disjoint from this one's).
+      image_shape: (H, W) of the static camera's images, or None. With it the belief keeps a pixel history of the
+        frames (:mod:`history`) and also calls an object revealed when the frames together show where it ends (an
+        object hidden by two others at once, each taken out in turn); None: one frame must show it
+        (:mod:`order`). ``for_shelf(..., camera=)`` sets it.
     """
 
     workspace: VoxelGrid
@@ -70,6 +74,7 @@ class PerceptionConfig:
     free_camera: tuple[float, ...] | None = None
     min_gap_m: float = 0.01
     prism_objects: bool = True
+    image_shape: tuple[int, int] | None = None
 
     @property
     def fine_workspace(self) -> VoxelGrid:
@@ -94,6 +99,7 @@ class PerceptionConfig:
                 camera.intrinsics, camera.T_world_cam, workspace.origin_m, workspace.high_m
             )
             settings["free_camera"] = convexity.camera_key(camera)
+            settings["image_shape"] = (int(camera.intrinsics.height), int(camera.intrinsics.width))
         settings.update(overrides)
         return PerceptionConfig(workspace=workspace, **settings)
 
@@ -116,6 +122,8 @@ class Belief:
       moved: (n_max,) bool, the object has been carried: its grid pose follows the robot, no more recentring.
       in_front: (n_max, n_max) int32 latest frame's "i in front of j at adjacent pixels" counts.
       flags: latest frame's uncertainty flags per object.
+      history: what the frames so far showed per pixel (:class:`history.PixelHistory`; (H, W) =
+        ``config.image_shape``, or (0, 0) without it).
       frames: () int32 number of observations fused.
       config: static settings.
     """
@@ -128,6 +136,7 @@ class Belief:
     moved: jax.Array
     in_front: jax.Array
     flags: order.UncertaintyFlags
+    history: history.PixelHistory
     frames: jax.Array
     config: PerceptionConfig = dataclasses.field(metadata=dict(static=True))
 
@@ -145,6 +154,7 @@ def init_belief(config: PerceptionConfig) -> Belief:
         moved=false,
         in_front=jnp.zeros((n, n), jnp.int32),
         flags=order.UncertaintyFlags(robot=false, no_return=false, border=false, shelf=false, tie=false),
+        history=history.PixelHistory.empty(n, config.image_shape or (0, 0)),
         frames=jnp.zeros((), jnp.int32),
         config=config,
     )

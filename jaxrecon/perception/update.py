@@ -2,9 +2,10 @@
 
 Per frame: the held object's grid takes its pose from the robot; the workspace's occlusion is
 labelled and intersected into the net occlusion; image cues give the occlusion order, the
-uncertainty flags and the statuses; newly seen objects get a model slot, and the grids of
-objects still at their first pose grow (recentre) to keep their visible points inside; then
-every object model fuses the frame, and its observed footprint (:mod:`footprint`) the frame's pixels.
+uncertainty flags and the statuses (with a pixel history, :mod:`history`, also over the frames so
+far); newly seen objects get a model slot, and the grids of objects still at their first pose grow
+(recentre) to keep their visible points inside; then every object model fuses the frame, and its
+observed footprint (:mod:`footprint`) the frame's pixels.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 
 from jaxrecon.camera import Camera, backproject, check_images
 from jaxrecon.env import Observation, ShapeError
-from jaxrecon.perception import convexity, footprint, occlusion, order, tsdf
+from jaxrecon.perception import convexity, footprint, history, occlusion, order, tsdf
 from jaxrecon.perception.belief import Belief, PerceptionConfig
 
 #: Visible bounds are taken from every BOUNDS_STRIDE-th pixel along each image axis (a 4x cheaper
@@ -190,6 +191,11 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
     )
     in_front, flags, counts = order._cues(depth_m, seg, support, n_max=cfg.n_max, depth_eps_m=cfg.depth_eps_m)
     status = order._update(belief.status, in_front, flags, counts)
+    pixels = belief.history
+    if pixels.image_shape == tuple(depth_m.shape):  # the belief keeps a pixel history (config.image_shape)
+        pixels = history._update(pixels, depth_m, seg, support, moved)
+        over_frames = history._clear(pixels, depth_eps_m=cfg.depth_eps_m) & ~moved
+        status = dataclasses.replace(status, revealed=status.revealed | over_frames)
     models = _activate_new(models, counts, lo, hi, cfg, belief.net_occluded)  # what the frames before saw
     models = tsdf.fuse_models(models, camera, depth_m, seg)
     fxy, fh = footprint.fuse(
@@ -207,6 +213,7 @@ def perceive_step(belief: Belief, camera: Camera, depth_m, seg, lo, hi, held_slo
         moved=moved,
         in_front=in_front,
         flags=flags,
+        history=pixels,
         frames=belief.frames + 1,
     )
 
