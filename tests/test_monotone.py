@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxrecon.algorithms import TIMING_KEYS, get
@@ -111,3 +112,53 @@ def test_a_failure_streak_with_occlusion_left_tries_a_reveal_move_before_failing
     streak = ["rearrange"] * monotone.ATTEMPTS  # one revealed candidate, the front box
     assert calls == streak + ["reveal"] + streak + ["reveal"]
     assert not r.success and r.failure_reason.startswith("every remaining candidate failed"), r.failure_reason
+
+
+def test_nothing_is_hidden_when_no_connected_part_of_the_occlusion_could_hold_an_object(paper):
+    """Occlusion left as two slivers (16 and 6 voxels, 22 cm^3 in all: more than ``HIDDEN_TOL_M3``, but no part can
+    hold the interior of the smallest object) counts as nothing hidden; the same slivers touching at a corner (one
+    26-connected part of 22), or one 2 x 2 x 7 block (28), do not. The parts match a flood fill."""
+    import dataclasses
+    import types
+
+    from jaxrecon.algorithms import monotone
+    from jaxrecon.perception import PerceptionConfig, init_belief
+
+    with World(paper.instances[0], paper.shelf, paper.camera) as world:
+        belief = init_belief(PerceptionConfig.for_shelf(world.shelf))
+    ws = belief.config.workspace
+
+    def ctx_with(*boxes):
+        mask = np.zeros(ws.shape, bool)
+        for lo, hi in boxes:
+            mask[tuple(slice(a, b) for a, b in zip(lo, hi))] = True
+        b = dataclasses.replace(belief, net_occluded=jnp.asarray(mask))
+        return types.SimpleNamespace(belief=b, floor_band_m=0.0), mask
+
+    slivers = [((20, 61, 1), (22, 62, 9)), ((10, 19, 1), (13, 21, 2))]  # 2 x 1 x 8 and 3 x 2 x 1 voxels
+    ctx, mask = ctx_with(*slivers)
+    parts = volumes.hideable_parts_m3(ctx.belief)
+    np.testing.assert_allclose(parts * 1e6, [16, 6])
+    assert volumes.hideable_occluded_m3(ctx.belief) > monotone.HIDDEN_TOL_M3
+    assert monotone._nothing_hidden(ctx)
+    touching, _ = ctx_with(((20, 61, 1), (22, 62, 9)), ((22, 62, 9), (25, 64, 10)))  # corner to corner
+    np.testing.assert_allclose(volumes.hideable_parts_m3(touching.belief) * 1e6, [22])
+    assert not monotone._nothing_hidden(touching)
+    block, _ = ctx_with(((12, 30, 3), (14, 32, 10)))
+    assert not monotone._nothing_hidden(block)
+    empty, _ = ctx_with()
+    assert len(volumes.hideable_parts_m3(empty.belief)) == 0 and monotone._nothing_hidden(empty)
+    # Flood fill oracle (26-neighbours) on the slivers.
+    left, sizes = set(map(tuple, np.argwhere(mask))), []
+    while left:
+        stack, size = [left.pop()], 0
+        while stack:
+            v = stack.pop()
+            size += 1
+            for d in np.ndindex(3, 3, 3):
+                w = tuple(np.add(v, d) - 1)
+                if w in left:
+                    left.remove(w)
+                    stack.append(w)
+        sizes.append(size)
+    np.testing.assert_allclose(parts * 1e6, sorted(sizes, reverse=True))

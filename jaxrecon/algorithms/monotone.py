@@ -15,7 +15,8 @@ own former place from the views made while they were held, or objects jointly hi
 partly revealed one, else the move that reveals the most, by the greedy baseline's estimate), and the queue is
 refilled from what they reveal. The algorithm does not know how many objects there
 are: it succeeds when no known object is unreconstructed and no occluded space that could hide an object is
-left (:func:`volumes.hideable_occluded`). Every loop is bounded: each iteration either reconstructs an object or
+left (no connected part of :func:`volumes.hideable_occluded` holds the interior of the smallest object,
+:data:`HIDDEN_TOL_M3`). Every loop is bounded: each iteration either reconstructs an object or
 counts a failure, and a failure streak ends the run (a reveal move resets it at most :data:`STUCK_MOVES` times).
 """
 
@@ -32,8 +33,9 @@ from jaxrecon.perception import order, volumes
 from jaxrecon.planning.primitives import Planner, PrimitiveResult, rearrange, reconstruct
 from jaxrecon.planning.reveal import reveal
 
-#: Remaining occlusion (outside the wall shell, m^3) at or under which nothing can hide: less than the interior
-#: (2 x 2 x 7 voxels of 1 cm) of the smallest benchmark object, 4 x 4 x 9 cm.
+#: Connected part of the remaining occlusion (outside the wall shell, m^3; :func:`volumes.hideable_parts_m3`) at or
+#: under which nothing can hide in it: less than the interior (2 x 2 x 7 voxels of 1 cm) of the smallest benchmark
+#: object, 4 x 4 x 9 cm, which is connected and so lies in one part.
 HIDDEN_TOL_M3 = 20e-6
 #: Tries each remaining candidate gets since the last success before the run fails.
 ATTEMPTS = 2
@@ -86,7 +88,7 @@ def finish(
 ) -> AlgorithmResult:
     """The end of a run, the same success rule for every algorithm: no stop ``reason``, every known object
     reconstructed, at least ``n_objects`` reconstructed (when given: the baselines know n) and no hideable
-    occlusion left (:func:`volumes.hideable_occluded_m3` at most ``HIDDEN_TOL_M3``). Logs the last line
+    occlusion left (no connected part of it larger than ``HIDDEN_TOL_M3``, :func:`_nothing_hidden`). Logs the last line
     (``t0``: the run's start, ``time.perf_counter()`` seconds). The result carries the final belief."""
     b = ctx.belief
     codes = np.asarray(order.status_codes(b.status))
@@ -95,7 +97,7 @@ def finish(
     hidden_m3 = volumes.hideable_occluded_m3(b, ctx.floor_band_m)
     left = [int(j) for j in np.flatnonzero(known & (codes != order.RECONSTRUCTED))]
     enough = n_objects is None or n_rec >= n_objects
-    success = not reason and not left and enough and hidden_m3 <= HIDDEN_TOL_M3
+    success = not reason and not left and enough and _nothing_hidden(ctx)
     if not reason and not success:
         if n_objects is None:
             reason = f"nothing left to try: objects {left} not reconstructed, {hidden_m3 * 1e6:.0f} cm^3 still hidden"
@@ -104,13 +106,18 @@ def finish(
                 f"{n_rec} of {n_objects} objects reconstructed (known, not reconstructed: {left}), "
                 f"{hidden_m3 * 1e6:.0f} cm^3 still hidden"
             )
+        parts = volumes.hideable_parts_m3(b, ctx.floor_band_m)
+        if len(parts) > 1:
+            reason += f" (largest part {parts[0] * 1e6:.0f} cm^3)"
     say(f"done in {time.perf_counter() - t0:.1f} s: {'success' if success else 'failure: ' + reason}")
     return AlgorithmResult(success, n_rec, tally.actions, tally.timings_s, tally.calls, hidden_m3, reason, belief=b)
 
 
 def _nothing_hidden(ctx: Planner) -> bool:
-    """Whether no occluded space that could hide an object is left (:func:`volumes.hideable_occluded`)."""
-    return volumes.hideable_occluded_m3(ctx.belief, ctx.floor_band_m) <= HIDDEN_TOL_M3
+    """Whether no occluded space that could hide an object is left: no connected part of
+    :func:`volumes.hideable_occluded` larger than ``HIDDEN_TOL_M3``."""
+    parts = volumes.hideable_parts_m3(ctx.belief, ctx.floor_band_m)
+    return len(parts) == 0 or parts[0] <= HIDDEN_TOL_M3
 
 
 def _reveal(ctx: Planner, tally: Tally, say) -> bool:

@@ -139,6 +139,19 @@ def hideable_occluded_m3(belief: Belief, floor_band_m: float = 0.0, shell_m: flo
     return float(jnp.count_nonzero(hideable_occluded(belief, floor_band_m, shell_m))) * v**3
 
 
+def hideable_parts_m3(belief: Belief, floor_band_m: float = 0.0, shell_m: float = 0.01) -> np.ndarray:
+    """(K,) float64 volumes of the connected parts of :func:`hideable_occluded` (26-connected voxels), largest
+    first, m^3 (empty: nothing hidden). An object's interior (the voxels wholly inside it, never observed free) is
+    connected, so it lies in one part: no part larger than a volume means no object of a larger interior is
+    hidden, however much occlusion is left in all."""
+    from scipy import ndimage
+
+    mask = np.asarray(hideable_occluded(belief, floor_band_m, shell_m))
+    labels, n = ndimage.label(mask, structure=np.ones((3, 3, 3), bool))
+    counts = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+    return np.sort(counts)[::-1].astype(np.float64) * belief.config.workspace.voxel_m**3
+
+
 @jax.jit
 def surface_evidence(models: ObjectModels) -> jax.Array:
     """(B, X, Y, Z) bool: observed voxels within one truncation distance of an observed surface (``tsdf < 1``),
