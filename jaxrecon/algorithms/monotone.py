@@ -94,10 +94,11 @@ def finish(
     codes = np.asarray(order.status_codes(b.status))
     known = np.asarray(b.models.label) >= 0
     n_rec = int(np.count_nonzero(known & (codes == order.RECONSTRUCTED)))
-    hidden_m3 = volumes.hideable_occluded_m3(b, ctx.floor_band_m)
+    parts = volumes.hideable_parts_m3(b, ctx.floor_band_m)
+    hidden_m3 = float(parts.sum())  # volumes.hideable_occluded_m3
     left = [int(j) for j in np.flatnonzero(known & (codes != order.RECONSTRUCTED))]
     enough = n_objects is None or n_rec >= n_objects
-    success = not reason and not left and enough and _nothing_hidden(ctx)
+    success = not reason and not left and enough and _fits_nothing(parts)
     if not reason and not success:
         if n_objects is None:
             reason = f"nothing left to try: objects {left} not reconstructed, {hidden_m3 * 1e6:.0f} cm^3 still hidden"
@@ -106,7 +107,6 @@ def finish(
                 f"{n_rec} of {n_objects} objects reconstructed (known, not reconstructed: {left}), "
                 f"{hidden_m3 * 1e6:.0f} cm^3 still hidden"
             )
-        parts = volumes.hideable_parts_m3(b, ctx.floor_band_m)
         if len(parts) > 1:
             reason += f" (largest part {parts[0] * 1e6:.0f} cm^3)"
     say(f"done in {time.perf_counter() - t0:.1f} s: {'success' if success else 'failure: ' + reason}")
@@ -116,7 +116,11 @@ def finish(
 def _nothing_hidden(ctx: Planner) -> bool:
     """Whether no occluded space that could hide an object is left: no connected part of
     :func:`volumes.hideable_occluded` larger than ``HIDDEN_TOL_M3``."""
-    parts = volumes.hideable_parts_m3(ctx.belief, ctx.floor_band_m)
+    return _fits_nothing(volumes.hideable_parts_m3(ctx.belief, ctx.floor_band_m))
+
+
+def _fits_nothing(parts: np.ndarray) -> bool:
+    """Whether no part of the hideable occlusion ((K,) volumes, m^3, largest first) exceeds ``HIDDEN_TOL_M3``."""
     return len(parts) == 0 or parts[0] <= HIDDEN_TOL_M3
 
 

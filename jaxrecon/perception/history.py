@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxrecon.env import SEG_SHELF, ShapeError
-from jaxrecon.perception.order import DEPTH_EPS_M
+from jaxrecon.perception.order import DEPTH_EPS_M, _neighbours
 
 
 @jax.tree_util.register_dataclass
@@ -72,21 +72,11 @@ def _update(history: PixelHistory, depth, seg, support, moved) -> PixelHistory:
     return PixelHistory(seen_depth_m=seen, behind_m=jnp.maximum(history.behind_m, now))
 
 
-def _neighbours(x: jax.Array, fill) -> jax.Array:
-    """(4, ..., H, W): each pixel's up, down, left and right neighbour in x (..., H, W); ``fill`` outside."""
-    H, W = x.shape[-2:]
-    pad = [(0, 0)] * (x.ndim - 2) + [(1, 1), (1, 1)]
-    p = jnp.pad(x, pad, constant_values=fill)
-    return jnp.stack(
-        [p[..., 0:H, 1 : W + 1], p[..., 2 : H + 2, 1 : W + 1], p[..., 1 : H + 1, 0:W], p[..., 1 : H + 1, 2 : W + 2]]
-    )
-
-
 @jax.jit(static_argnames=("depth_eps_m",))
 def _clear(history: PixelHistory, depth_eps_m: float) -> jax.Array:
     seen = history.seen_depth_m  # (n, H, W)
     inside = seen > 0
-    nb_inside = _neighbours(inside, False)  # (4, n, H, W); outside the image: not the object ...
+    nb_inside = jax.vmap(lambda m: _neighbours(m, False), out_axes=1)(inside)  # (4, n, H, W); outside: not it ...
     nb_behind = _neighbours(history.behind_m, 0.0)[:, None]  # (4, 1, H, W); ... and no evidence there
     open_edge = inside[None] & ~nb_inside & ~(nb_behind > seen[None] + depth_eps_m)
     return inside.any(axis=(1, 2)) & ~open_edge.any(axis=(0, 2, 3))
