@@ -40,11 +40,15 @@ class ReconstructConfig(GraspConfig):
     """The pick's distances (:class:`GraspConfig`) and the sensing phase's budget."""
 
     candidates: int = 256
-    max_waypoints: int = 4
+    #: At most this many sensing poses. What stays unseen stays in the object's volume for good (its plausible
+    #: volume, which every later placement and check uses): on a crowded shelf a few centimetres of unseen back
+    #: can leave a large object no placement at all (ycb-8-3's cracker box, 4 cm deep behind its back face after
+    #: 4 poses and a 25 % stop), so sensing goes on longer than the information gain alone would ask.
+    max_waypoints: int = 8
     #: Sensing stops when the unseen surface (primitives.unseen_surface_count) is at most this fraction of
     #: what it was after the extraction, or at most ``unseen_voxels``. Not 0: the face under the cup and
     #: the tool's shadow stay unseen while the object is held.
-    unseen_fraction: float = 0.25
+    unseen_fraction: float = 0.05
     unseen_voxels: int = 40
     tries_per_waypoint: int = 3
     #: IK (and the collision check) runs on the candidates in batches of this many, best info gain first, until a
