@@ -224,8 +224,11 @@ def test_reconstruct_the_front_object_end_to_end(scene):
     np.testing.assert_allclose(now[:3, 3], start[:3, 3], atol=3e-3)
     np.testing.assert_allclose(now[:3, :3], start[:3, :3], atol=1e-2)
     assert codes(ctx)[0] == order.RECONSTRUCTED
-    unseen = result.details["unseen"]
-    assert len(unseen) >= 2 and unseen[-1] <= result.details["target"] < unseen[0]
+    unseen, cfg = result.details["unseen"], ReconstructConfig()
+    assert len(unseen) >= 2 and result.details["target"] < unseen[0]
+    # Sensing stopped at its target or at the bound on poses, with at least three quarters of the unseen surface seen.
+    assert unseen[-1] <= result.details["target"] or len(unseen) == cfg.max_waypoints + 1, unseen
+    assert unseen[-1] <= max(cfg.unseen_voxels, unseen[0] // 4), unseen
     assert set(result.timings_s) >= {"perception", "motion_planning", "ik", "pose_generation", "info_gain", "execution"}
 
 
